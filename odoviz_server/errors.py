@@ -1,0 +1,77 @@
+"""Typed errors. Each carries what a user needs to fix the problem; the HTTP status and the CLI
+exit code of every error are decided in one place each (``api/errors.py`` and ``cli.py``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class OdovizError(Exception):
+    """Base of every error this project raises on purpose (never a bug)."""
+
+    #: HTTP status the API answers with; the CLI maps every OdovizError to exit code 2.
+    http_status = 400
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.message = message
+
+    def to_dict(self) -> dict[str, object]:
+        """A JSON-able description: ``{"error": <class name>, "message": ...}`` plus subclass fields."""
+        return {"error": type(self).__name__, "message": self.message}
+
+
+class ParseError(OdovizError):
+    """A file could not be read as the format its parser expects.
+
+    Args:
+        file: the file that is wrong.
+        reason: what is wrong, e.g. ``"expected 15 columns, found 14"``.
+        line: 1-based line number where the problem is, when it is on one line.
+        field: the column or key that is wrong, when known.
+    """
+
+    http_status = 422
+
+    def __init__(self, file: Path | str, reason: str, line: int | None = None, field: str | None = None):
+        self.file = str(file)
+        self.reason = reason
+        self.line = line
+        self.field = field
+        where = self.file if line is None else f"{self.file}:{line}"
+        what = reason if field is None else f"{field}: {reason}"
+        super().__init__(f"{where}: {what}")
+
+    def to_dict(self) -> dict[str, object]:
+        return {**super().to_dict(), "file": self.file, "line": self.line, "field": self.field,
+                "reason": self.reason}
+
+
+class ConfError(OdovizError):
+    """Invalid parameters: an unknown conf key, a wrong type, a value out of range."""
+
+    http_status = 422
+
+
+class UnknownParserError(OdovizError):
+    """No parser of that name is registered, or none recognises the file."""
+
+    http_status = 422
+
+
+class PathError(OdovizError):
+    """A path that is not allowed: outside the data root, absolute, with ``..`` or NUL bytes."""
+
+    http_status = 403
+
+
+class NotFoundError(OdovizError):
+    """A file, directory or loaded trajectory that does not exist."""
+
+    http_status = 404
+
+
+class PluginError(OdovizError):
+    """A plugin failed to load, or registered a name that is already taken."""
+
+    http_status = 500

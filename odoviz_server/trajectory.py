@@ -1,0 +1,159 @@
+"""The one trajectory type every parser returns: immutable, columnar, numpy.
+
+Conventions (in the names, as evo does):
+    * ``timestamps_s``      (N,) float64, seconds (UNIX time where the source has it).
+    * ``timestamps_us``     (N,) int64, exact microseconds where the source has them, else None.
+    * ``positions_xyz_m``   (N, 3) float64, metres in ``meta.frame`` (e.g. ENU about ``meta.origin_lla``).
+    * ``orientations_wxyz`` (N, 4) float64 unit quaternions, body-to-frame rotation, or None.
+    * ``headings_deg``      (N,) float64, degrees clockwise from north (0 = north) in [0, 360), or None.
+    * ``gps_lla``           (N, 3) float64 latitude, longitude (degrees) and altitude (metres), or None.
+    * ``images``            camera variant -> (N,) str array of image names (relative to the run), "" = none.
+    * ``valid``             (N,) bool: False where the pose has no usable position (e.g. New College NaN rows)
+                            or lies outside the INS span it was interpolated from.
+    * ``indices``           (N,) int64: the pose's index in its source (row, frame or camera number).
+
+Operations return new objects; arrays are read-only so several users can share one trajectory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from odoviz_server.errors import OdovizError
+
+
+@dataclass(frozen=True)
+class PointCloud:
+    """A point cloud: ``xyz_m`` (M, 3) float64 in the trajectory's frame, ``rgb`` (M, 3) uint8."""
+
+    xyz_m: np.ndarray
+    rgb: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "xyz_m", _frozen(self.xyz_m, np.float64, (-1, 3), "point_cloud.xyz_m"))
+        object.__setattr__(self, "rgb", _frozen(self.rgb, np.uint8, (len(self.xyz_m), 3), "point_cloud.rgb"))
+
+    def __len__(self) -> int:
+        return len(self.xyz_m)
+
+
+@dataclass(frozen=True)
+class TrajectoryMeta:
+    """Where a trajectory came from and how to read its coordinates.
+
+    Attributes:
+        dataset: human name of the dataset, e.g. ``"Oxford RobotCar"``.
+        parser: registered parser name; ``parser_version`` its version string.
+        source_files: files read, relative to the data root where possible.
+        frame: description of the position frame, e.g. ``"ENU about origin_lla"`` or ``"KITTI camera 0"``.
+        origin_lla: (lat, lon, alt) of the local frame's origin, when positions come from GPS.
+        pose_source: what one pose is: ``"image timestamps"`` or ``"INS/GPS records"`` etc.
+        notes: free-form facts worth showing (e.g. how many image timestamps fell outside the INS span).
+    """
+
+    dataset: str
+    parser: str
+    parser_version: str
+    source_files: tuple[str, ...] = ()
+    frame: str = "local"
+    origin_lla: tuple[float, float, float] | None = None
+    pose_source: str = "records"
+    notes: tuple[str, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """An immutable, columnar sequence of N poses. See the module docstring for shapes and units."""
+
+    timestamps_s: np.ndarray
+    positions_xyz_m: np.ndarray
+    meta: TrajectoryMeta
+    timestamps_us: np.ndarray | None = None
+    orientations_wxyz: np.ndarray | None = None
+    headings_deg: np.ndarray | None = None
+    gps_lla: np.ndarray | None = None
+    images: dict[str, np.ndarray] = field(default_factory=dict)
+    valid: np.ndarray | None = None
+    indices: np.ndarray | None = None
+    point_cloud: PointCloud | None = None
+
+    def __post_init__(self) -> None:
+        n = len(np.asarray(self.timestamps_s))
+        put = object.__setattr__
+        put(self, "timestamps_s", _frozen(self.timestamps_s, np.float64, (n,), "timestamps_s"))
+        put(self, "positions_xyz_m", _frozen(self.positions_xyz_m, np.float64, (n, 3), "positions_xyz_m"))
+        put(self, "timestamps_us", _optional(self.timestamps_us, np.int64, (n,), "timestamps_us"))
+        put(self, "orientations_wxyz", _optional(self.orientations_wxyz, np.float64, (n, 4), "orientations_wxyz"))
+        put(self, "headings_deg", _optional(self.headings_deg, np.float64, (n,), "headings_deg"))
+        put(self, "gps_lla", _optional(self.gps_lla, np.float64, (n, 3), "gps_lla"))
+        put(self, "images", {cam: _frozen(names, np.str_, (n,), f"images[{cam}]")
+                             for cam, names in self.images.items()})
+        valid = np.ones(n, bool) if self.valid is None else self.valid
+        put(self, "valid", _frozen(valid, np.bool_, (n,), "valid"))
+        indices = np.arange(n) if self.indices is None else self.indices
+        put(self, "indices", _frozen(indices, np.int64, (n,), "indices"))
+
+    def __len__(self) -> int:
+        return len(self.timestamps_s)
+
+    @property
+    def cameras(self) -> list[str]:
+        """Names of the camera variants that have image names."""
+        return list(self.images)
+
+    @property
+    def has_gps(self) -> bool:
+        return self.gps_lla is not None
+
+    def select(self, which: np.ndarray) -> Trajectory:
+        """A new trajectory holding only the poses ``which`` (an index array or a boolean mask)."""
+        which = np.asarray(which)
+        if which.dtype != np.bool_:
+            which = which.astype(np.int64)
+
+        def take(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else a[which]
+
+        return dataclasses.replace(
+            self,
+            timestamps_s=self.timestamps_s[which],
+            positions_xyz_m=self.positions_xyz_m[which],
+            timestamps_us=take(self.timestamps_us),
+            orientations_wxyz=take(self.orientations_wxyz),
+            headings_deg=take(self.headings_deg),
+            gps_lla=take(self.gps_lla),
+            images={cam: names[which] for cam, names in self.images.items()},
+            valid=self.valid[which],
+            indices=self.indices[which],
+        )
+
+    def replace(self, **changes: Any) -> Trajectory:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+def _frozen(a: Any, dtype: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
+    """``a`` as a read-only array of ``dtype`` and ``shape`` (-1 = any); raises on a mismatch."""
+    arr = np.asarray(a)
+    if dtype is np.str_:
+        if arr.dtype.kind != "U":
+            arr = arr.astype(np.str_)
+    elif arr.dtype != dtype:
+        arr = arr.astype(dtype)
+    if arr.ndim != len(shape) or any(want not in (-1, got) for want, got in zip(shape, arr.shape, strict=False)):
+        raise OdovizError(f"trajectory field {name}: expected shape {shape}, got {arr.shape}")
+    if arr.flags.writeable:
+        arr = arr.copy() if arr.base is not None else arr
+        arr.flags.writeable = False
+    return arr
+
+
+def _optional(a: Any, dtype: Any, shape: tuple[int, ...], name: str) -> np.ndarray | None:
+    return None if a is None else _frozen(a, dtype, shape, name)

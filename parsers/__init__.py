@@ -1,0 +1,1 @@
+"""Built-in dataset parsers: one module per format, each with a ``register(registry)`` function."""

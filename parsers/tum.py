@@ -1,0 +1,61 @@
+"""TUM RGB-D trajectory files: ``timestamp tx ty tz qx qy qz qw`` per line, ``#`` comments."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from odoviz_server.parser import Parser, Progress, SamplingDefaults, no_progress
+from odoviz_server.registry import Registry
+from odoviz_server.rotations import yaw_deg_from_wxyz
+from odoviz_server.textio import load_table, read_bytes, require_finite, require_increasing
+from odoviz_server.trajectory import Trajectory, TrajectoryMeta
+
+COLUMNS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
+
+
+class TumParser(Parser):
+    name = "tum"
+    version = "1"
+    description = "TUM format: 'timestamp tx ty tz qx qy qz qw' per line (seconds, metres, unit quaternion)"
+    dataset = "TUM"
+    path_keywords = ("tum",)
+    file_patterns = ("*.txt", "*.tum")
+    default_sampling = SamplingDefaults(every_m=1.0)
+
+    @classmethod
+    def sniff(cls, path: Path, head: str) -> float:
+        lines = [ln for ln in head.splitlines()[:20] if ln.strip() and not ln.startswith("#")][:-1] or \
+            [ln for ln in head.splitlines() if ln.strip() and not ln.startswith("#")][:1]
+        if not lines:
+            return 0.0
+        try:
+            ok = all(len(ln.split()) == 8 and [float(v) for v in ln.split()] for ln in lines)
+        except ValueError:
+            return 0.0
+        return 0.6 if ok else 0.0
+
+    def load(self, path: Path, conf: Mapping[str, Any], progress: Progress = no_progress) -> Trajectory:
+        data = read_bytes(path)
+        table = load_table(path, data, 8, range(8), comments="#", names=COLUMNS)
+        require_finite(path, data, table, "pose", comments="#")
+        require_increasing(path, data, table[:, 0], comments="#")
+        # TUM stores qx qy qz qw; the trajectory keeps w first.
+        wxyz = table[:, [7, 4, 5, 6]]
+        wxyz = wxyz / np.linalg.norm(wxyz, axis=1, keepdims=True)
+        return Trajectory(
+            timestamps_s=table[:, 0],
+            positions_xyz_m=table[:, 1:4],
+            orientations_wxyz=wxyz,
+            headings_deg=yaw_deg_from_wxyz(wxyz),
+            meta=TrajectoryMeta(dataset=self.dataset, parser=self.name, parser_version=self.version,
+                                source_files=(path.name,), frame="file's world frame",
+                                pose_source="trajectory file rows"),
+        )
+
+
+def register(registry: Registry) -> None:
+    registry.add_parser(TumParser)

@@ -1,0 +1,1 @@
+"""Built-in extensions, registered exactly as a lab's own plugin would be."""

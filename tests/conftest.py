@@ -1,0 +1,28 @@
+"""Shared fixtures. Real sample files are read in place from ../shared/data (never copied)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from odoviz_server.registry import Registry, build_registry
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """../shared/data; skipped when absent, except in CI (CI=true) where its absence fails the run."""
+    if not SHARED_DATA.is_dir():
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"CI=true but the real sample data is missing: {SHARED_DATA}")
+        pytest.skip(f"real sample data not found at {SHARED_DATA}")
+    return SHARED_DATA
+
+
+@pytest.fixture()
+def registry() -> Registry:
+    """A fresh registry with the built-in plugins only (no entry points, no folders)."""
+    return build_registry(use_entry_points=False)
