@@ -8,6 +8,7 @@ Line numbers are 1-based and count every physical line of the file.
 from __future__ import annotations
 
 import io
+import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -90,8 +91,10 @@ def load_table(path: Path, data: bytes, ncols: int | Sequence[int], usecols: Seq
     allowed = {ncols} if isinstance(ncols, int) else set(ncols)
     body = _skip(data, skip_lines)
     try:
-        arr = np.loadtxt(io.BytesIO(body), delimiter=delimiter, usecols=tuple(usecols),
-                         comments=comments, dtype=np.float64, ndmin=2, encoding="utf-8")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data": reported below
+            arr = np.loadtxt(io.BytesIO(body), delimiter=delimiter, usecols=tuple(usecols),
+                             comments=comments, dtype=np.float64, ndmin=2, encoding="utf-8")
     except ValueError:
         arr = None
     if arr is not None and _field_count_ok(body, len(arr), allowed, max(usecols), delimiter, comments):

@@ -150,7 +150,8 @@ def _frozen(a: Any, dtype: Any, shape: tuple[int, ...], name: str) -> np.ndarray
     if arr.ndim != len(shape) or any(want not in (-1, got) for want, got in zip(shape, arr.shape, strict=False)):
         raise OdovizError(f"trajectory field {name}: expected shape {shape}, got {arr.shape}")
     if arr.flags.writeable:
-        arr = arr.copy() if arr.base is not None else arr
+        # Copy, so that no caller keeps a writable handle on data other users share.
+        arr = arr.copy()
         arr.flags.writeable = False
     return arr
 
