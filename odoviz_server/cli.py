@@ -75,17 +75,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--debug", action="store_true", help="show tracebacks")
-    common.add_argument("--plugins-dir", action="append", type=Path, default=[],
-                        help="also load every *.py in this folder as a plugin (repeatable)")
-    common.add_argument("--state-dir", type=Path, default=None,
-                        help="cache and demo folder (default: $ODOVIZ_STATE_DIR or ~/.cache/odoviz-server)")
-
-    top = argparse.ArgumentParser(prog="odoviz", parents=[common],
-                                  description="Browse, inspect and curate dataset trajectories.")
+    top = argparse.ArgumentParser(prog="odoviz", description="Browse, inspect and curate dataset trajectories.")
     top.add_argument("--version", action="version", version=f"odoviz-server {__version__}")
+    add_common_options(top, defaults={"debug": False, "plugins_dir": [], "state_dir": None})
     top.set_defaults(command=lambda args: top.print_help())
+    common = argparse.ArgumentParser(add_help=False)
+    # SUPPRESS: a subcommand's unset copy must not overwrite a value given before the command.
+    add_common_options(common, defaults={k: argparse.SUPPRESS for k in ("debug", "plugins_dir", "state_dir")})
     sub = top.add_subparsers(title="commands")
 
     serve = sub.add_parser("serve", parents=[common], help="start the web server")
@@ -116,6 +112,15 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("dir", type=Path)
     demo.set_defaults(command=cmd_demo)
     return top
+
+
+def add_common_options(parser: argparse.ArgumentParser, defaults: dict[str, Any]) -> None:
+    """Options accepted before or after any command."""
+    parser.add_argument("--debug", action="store_true", default=defaults["debug"], help="show tracebacks")
+    parser.add_argument("--plugins-dir", action="append", type=Path, default=defaults["plugins_dir"],
+                        help="also load every *.py in this folder as a plugin (repeatable)")
+    parser.add_argument("--state-dir", type=Path, default=defaults["state_dir"],
+                        help="cache and demo folder (default: $ODOVIZ_STATE_DIR or ~/.cache/odoviz-server)")
 
 
 # -- commands ----------------------------------------------------------------------------------

@@ -28,7 +28,7 @@ def read_bytes(path: Path) -> bytes:
         raw = f.read()
     if raw.startswith(BOM):
         raw = raw[len(BOM):]
-    if not raw.strip():
+    if not raw or raw.isspace():  # isspace() scans without copying: strip() copied every big file
         raise ParseError(path, "file is empty")
     nul = raw.find(b"\x00")
     if nul >= 0:
@@ -90,14 +90,18 @@ def load_table(path: Path, data: bytes, ncols: int | Sequence[int], usecols: Seq
     """
     allowed = {ncols} if isinstance(ncols, int) else set(ncols)
     body = _skip(data, skip_lines)
+    # When every column is used, numpy itself rejects ragged lines, so the Python count check is not needed.
+    whole = len(allowed) == 1 and sorted(usecols) == list(range(min(allowed)))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # "input contained no data": reported below
-            arr = np.loadtxt(io.BytesIO(body), delimiter=delimiter, usecols=tuple(usecols),
+            arr = np.loadtxt(io.BytesIO(body), delimiter=delimiter, usecols=None if whole else tuple(usecols),
                              comments=comments, dtype=np.float64, ndmin=2, encoding="utf-8")
     except ValueError:
         arr = None
-    if arr is not None and _field_count_ok(body, len(arr), allowed, max(usecols), delimiter, comments):
+    if arr is not None and whole:
+        arr = arr[:, list(usecols)] if arr.shape[1] == min(allowed) else None
+    if arr is not None and (whole or _field_count_ok(body, len(arr), allowed, max(usecols), delimiter, comments)):
         if arr.shape[0] == 0:
             raise ParseError(path, "no data lines")
         return arr

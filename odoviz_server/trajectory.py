@@ -80,8 +80,9 @@ class Trajectory:
     headings_deg: np.ndarray | None = None
     gps_lla: np.ndarray | None = None
     images: dict[str, np.ndarray] = field(default_factory=dict)
-    valid: np.ndarray | None = None
-    indices: np.ndarray | None = None
+    # None means "all valid" / "0..N-1"; __post_init__ always fills them in, so readers see arrays.
+    valid: np.ndarray = None  # type: ignore[assignment]
+    indices: np.ndarray = None  # type: ignore[assignment]
     point_cloud: PointCloud | None = None
 
     def __post_init__(self) -> None:

@@ -1,0 +1,39 @@
+"""Typed dependencies: every route gets settings, registry and store through these aliases.
+
+Everything lives on ``app.state`` (set by :func:`odoviz_server.app.create_app`), never in module
+globals, so two apps in one process (tests) never share anything; tests may still swap one out with
+``app.dependency_overrides[get_settings] = ...``.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+
+from odoviz_server.registry import Registry
+from odoviz_server.settings import Settings
+from odoviz_server.store import TrajectoryStore
+
+
+def get_settings(request: Request) -> Settings:
+    """The settings of the app serving ``request``."""
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+def get_registry(request: Request) -> Registry:
+    """The plugin registry of the app serving ``request``."""
+    registry: Registry = request.app.state.registry
+    return registry
+
+
+def get_store(request: Request) -> TrajectoryStore:
+    """The trajectory store of the app serving ``request``."""
+    store: TrajectoryStore = request.app.state.store
+    return store
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+RegistryDep = Annotated[Registry, Depends(get_registry)]
+StoreDep = Annotated[TrajectoryStore, Depends(get_store)]

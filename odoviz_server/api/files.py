@@ -1,0 +1,69 @@
+"""Browsing the data root: JSON directory listings (like nginx's JSON autoindex) and raw downloads.
+
+Every path goes through :func:`resolve_in_root` first. Entries that are symlinks leading outside the
+data root (or nowhere) are left out of listings, as they could not be opened anyway.
+"""
+
+from __future__ import annotations
+
+import os
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from fastapi import APIRouter
+from fastapi.responses import FileResponse
+
+from odoviz_server.api.deps import SettingsDep
+from odoviz_server.errors import NotFoundError
+from odoviz_server.paths import resolve_in_root
+
+router = APIRouter(tags=["files"])
+
+
+@router.get("/api/files", include_in_schema=False)
+@router.get("/api/files/{path:path}")
+def list_files(settings: SettingsDep, path: str = "") -> list[dict[str, Any]]:
+    """A directory's entries ``[{"name", "type": "file"|"directory", "size", "mtime"}]`` sorted by
+    name (directories first); for a file, its single entry. ``size`` is bytes (None for directories),
+    ``mtime`` ISO 8601 UTC."""
+    target = resolve_in_root(settings.data_root, path)
+    if not target.is_dir():
+        return [_entry(target.name, os.stat(target))]
+    base = Path(os.path.realpath(settings.data_root))
+    entries = [_entry(e.name, st) for e in _scan(target) if (st := _stat_inside(e, base)) is not None]
+    return sorted(entries, key=lambda e: (e["type"] != "directory", e["name"]))
+
+
+@router.get("/files/{path:path}", response_class=FileResponse)
+def download(settings: SettingsDep, path: str) -> FileResponse:
+    """The raw file; honours ``Range`` requests (206 with Content-Range, 416 when unsatisfiable)."""
+    target = resolve_in_root(settings.data_root, path)
+    if not target.is_file():
+        raise NotFoundError(f"{path!r} is a directory, not a file")
+    return FileResponse(target)
+
+
+def _scan(folder: Path) -> list[os.DirEntry[str]]:
+    try:
+        with os.scandir(folder) as it:
+            return list(it)
+    except PermissionError:
+        raise NotFoundError("directory cannot be read") from None
+
+
+def _stat_inside(entry: os.DirEntry[str], base: Path) -> os.stat_result | None:
+    """The entry's stat (following symlinks), or None when it is a symlink out of ``base`` or broken."""
+    try:
+        if entry.is_symlink() and not Path(os.path.realpath(entry.path)).is_relative_to(base):
+            return None
+        return entry.stat()
+    except OSError:
+        return None
+
+
+def _entry(name: str, st: os.stat_result) -> dict[str, Any]:
+    is_dir = (st.st_mode & 0o170000) == 0o040000
+    mtime = datetime.fromtimestamp(st.st_mtime, tz=UTC).isoformat().replace("+00:00", "Z")
+    return {"name": name, "type": "directory" if is_dir else "file", "size": None if is_dir else st.st_size,
+            "mtime": mtime}

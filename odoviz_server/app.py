@@ -1,0 +1,59 @@
+"""The FastAPI application: one router module per resource, joined here."""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+from fastapi import FastAPI
+from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
+
+from odoviz_server import __version__
+from odoviz_server.api import files, parsers, plugins, trajectories
+from odoviz_server.api.errors import install_error_handlers
+from odoviz_server.errors import NotFoundError
+from odoviz_server.registry import Registry, build_registry
+from odoviz_server.settings import Settings
+from odoviz_server.store import TrajectoryStore
+
+
+def create_app(settings: Settings, registry: Registry | None = None) -> FastAPI:
+    """A new app serving ``settings.data_root``.
+
+    Args:
+        settings: data root, state folder, plugin folders.
+        registry: the plugins to use; None builds a fresh one from ``settings.plugin_dirs`` (each app
+            has its own, so apps in one process never share state).
+    Raises:
+        NotFoundError: when the data root is not a directory.
+        PluginError: when a plugin fails to load.
+    """
+    if not settings.data_root.is_dir():
+        raise NotFoundError(f"data root {settings.data_root} is not a directory")
+    registry = build_registry(settings.plugin_dirs) if registry is None else registry
+    app = FastAPI(title="odoviz-server", version=__version__,
+                  description="Browse, inspect and curate trajectories of driving datasets.")
+    app.state.settings = settings
+    app.state.registry = registry
+    app.state.store = TrajectoryStore(registry, settings.cache_dir, data_root=settings.data_root,
+                                      memory_items=settings.memory_trajectories)
+    install_error_handlers(app)
+    for module in (files, parsers, plugins, trajectories):
+        app.include_router(module.router)
+    plugins.mount_plugin_routers(app, registry)
+    mount_web_ui(app)
+    return app
+
+
+def mount_web_ui(app: FastAPI) -> None:
+    """Serve the browser UI (package ``odoviz_server.web``): ``/`` is its page, ``/static/`` its files."""
+    web = Path(importlib.import_module("odoviz_server.web").__file__ or "").parent
+    index = web / "index.html"
+    if not index.is_file():
+        return
+    app.mount("/static", StaticFiles(directory=web), name="static")
+
+    @app.get("/", include_in_schema=False)
+    def home() -> FileResponse:
+        return FileResponse(index)

@@ -1,0 +1,170 @@
+"""KITTI Odometry ground truth: ``poses/NN.txt``, one 3×4 pose [R|t] per line (12 floats, row-major).
+
+Each pose is camera 0 in the frame of the first camera pose (x right, y down, z forward), so the
+ground plane is x–z and −y is up. Timestamps come from the sequence's ``times.txt`` (seconds, one
+per line), found beside the poses in any of the layouts listed in :func:`find_times_file`; without
+one, pose ``i`` is given ``i × frame_period_s`` and a note says so. Images are
+``sequences/NN/image_0 … image_3/NNNNNN.png`` (image_2 is the left colour camera), exposed as the
+cameras ``cam_0`` … ``cam_3``.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from odoviz_server.errors import ConfError, ParseError
+from odoviz_server.parser import Offsets, Parser, Progress, SamplingDefaults, no_progress
+from odoviz_server.registry import Registry
+from odoviz_server.rotations import matrix_to_wxyz
+from odoviz_server.textio import line_of_row, load_table, read_bytes, require_finite, require_increasing
+from odoviz_server.trajectory import Trajectory, TrajectoryMeta
+
+COLUMNS = ("r11", "r12", "r13", "tx", "r21", "r22", "r23", "ty", "r31", "r32", "r33", "tz")
+CAMERAS = ("cam_0", "cam_1", "cam_2", "cam_3")
+#: Largest |R·Rᵀ − I| entry accepted: the files print 7 significant digits, so real rotations deviate
+#: by ~1e-7; anything near 1e-3 is not a rotation (e.g. a TUM or other 12-column table).
+ROTATION_TOLERANCE = 1e-3
+
+
+class KittiParser(Parser):
+    """KITTI Odometry poses (``poses/NN.txt``) with the sequence's ``times.txt``."""
+
+    name = "kitti"
+    version = "1"
+    description = "KITTI Odometry poses/NN.txt: 12 floats per line, the 3x4 pose [R|t] of camera 0, row-major"
+    dataset = "KITTI Odometry"
+    path_keywords = ("kitti",)
+    file_patterns = ("poses/*.txt", "*_gt.txt")
+    cameras = CAMERAS
+    #: frame_period_s: time between poses used only when no times file is found (KITTI records at 10 Hz).
+    default_conf = {"frame_period_s": 0.1}
+    # The original tool turned KITTI's y-down camera frame upright by rotating −180° about Y (METHODS.md §5).
+    default_offsets = Offsets(rotation_deg=(0.0, -180.0, 0.0))
+    default_sampling = SamplingDefaults(every_m=10.0)
+    #: KITTI's ground plane is x–z (y points down): summary.py measures path length there.
+    ground_axes = (0, 2)
+
+    @classmethod
+    def sniff(cls, path: Path, head: str) -> float:
+        rows = _numeric_head_rows(head)
+        if not rows or any(len(r) != 12 for r in rows):
+            return 0.0
+        # A 3x4 [R|t] has its 9 rotation entries in [-1, 1]; other 12-number tables rarely do.
+        rotation_like = all(abs(r[i]) <= 1.0 + 1e-6 for r in rows for i in (0, 1, 2, 4, 5, 6, 8, 9, 10))
+        return 0.8 if rotation_like else 0.0
+
+    def load(self, path: Path, conf: Mapping[str, Any], progress: Progress = no_progress) -> Trajectory:
+        period = self.resolve_conf(conf)["frame_period_s"]
+        if not period > 0:
+            raise ConfError(f"parser 'kitti': frame_period_s must be > 0, got {period}")
+        data = read_bytes(path)
+        table = load_table(path, data, 12, range(12), names=COLUMNS)
+        require_finite(path, data, table, "pose")
+        matrices = table.reshape(-1, 3, 4)
+        _require_rotations(path, data, matrices[:, :, :3])
+        progress(0.6, "poses read")
+        times, times_file, notes = self._timestamps(path, len(table), period)
+        rotations = matrices[:, :, :3]
+        names = np.array([f"{i:06d}.png" for i in range(len(table))])
+        sources = (str(path),) if times_file is None else (str(path), str(times_file))
+        return Trajectory(
+            timestamps_s=times,
+            positions_xyz_m=matrices[:, :, 3],
+            orientations_wxyz=matrix_to_wxyz(rotations),
+            headings_deg=headings_from_rotations(rotations),
+            # One shared read-only array: every camera has an image of the same number per pose.
+            images={cam: names for cam in CAMERAS},
+            meta=TrajectoryMeta(dataset=self.dataset, parser=self.name, parser_version=self.version,
+                                source_files=sources,
+                                frame=f"KITTI {sequence_id(path)}: camera 0 of the first pose (x right, y down, z forward)",
+                                pose_source="ground-truth poses, one per image", notes=tuple(notes)),
+        )
+
+    def _timestamps(self, path: Path, n: int, period: float) -> tuple[np.ndarray, Path | None, list[str]]:
+        """(n,) seconds from the times file beside ``path``, or ``index × period`` with a note."""
+        times_file = find_times_file(path)
+        if times_file is None:
+            return np.arange(n) * period, None, [f"no times file found: timestamps are index x {period} s"]
+        data = read_bytes(times_file)
+        times = load_table(times_file, data, 1, [0], names=("time_s",))[:, 0]
+        require_finite(times_file, data, times, "time_s")
+        if len(times) != n:
+            line = line_of_row(data, n) if len(times) > n else data.count(b"\n") + 1
+            raise ParseError(times_file, f"has {len(times)} timestamps but {path.name} has {n} poses", line=line)
+        require_increasing(times_file, data, times, "time_s")
+        return times, times_file, []
+
+    def image_root(self, trajectory: Trajectory, camera: str) -> Path | None:
+        if camera not in CAMERAS or not trajectory.meta.source_files:
+            return None
+        poses = Path(trajectory.meta.source_files[0])
+        return kitti_root(poses) / "sequences" / sequence_id(poses) / f"image_{camera[-1]}"
+
+
+def headings_from_rotations(rotations: np.ndarray) -> np.ndarray:
+    """(N,) headings in degrees [0, 360) of the forward (z) axis of (N, 3, 3) camera-to-world rotations.
+
+    Projected on the x–z ground plane with the first pose's forward (+z) as "north" and its right
+    (+x) as "east", so turning right (clockwise seen from above, where −y is up) increases it.
+    """
+    forward = rotations[:, :, 2]
+    return np.mod(np.degrees(np.arctan2(forward[:, 0], forward[:, 2])), 360.0)
+
+
+def sequence_id(poses: Path) -> str:
+    """The sequence number of a poses file: ``00`` for ``poses/00.txt`` or ``KITTI_00_gt.txt``."""
+    if poses.stem.isdigit():
+        return poses.stem
+    match = re.search(r"(?<!\d)(\d{2})(?!\d)", poses.stem)
+    return match.group(1) if match else poses.stem
+
+
+def kitti_root(poses: Path) -> Path:
+    """The dataset folder holding ``poses/`` and ``sequences/`` (the poses file's folder otherwise)."""
+    return poses.parent.parent if poses.parent.name == "poses" else poses.parent
+
+
+def find_times_file(poses: Path) -> Path | None:
+    """The first existing times file of ``poses`` among the known layouts, or None.
+
+    Tried in order: ``sequences/NN/times.txt`` (the official layout), ``time/NN.txt`` and
+    ``times/NN.txt`` beside ``poses/``, then siblings ``<name>_times.txt``, ``NN_times.txt``
+    and ``times.txt``.
+    """
+    root, seq = kitti_root(poses), sequence_id(poses)
+    candidates = [root / "sequences" / seq / "times.txt", root / "time" / f"{seq}.txt",
+                  root / "times" / f"{seq}.txt", poses.with_name(f"{poses.stem}_times.txt"),
+                  poses.with_name(f"{seq}_times.txt"), poses.with_name("times.txt")]
+    return next((c for c in candidates if c.is_file() and c != poses), None)
+
+
+def _require_rotations(path: Path, data: bytes, rotations: np.ndarray) -> None:
+    """Raise ParseError at the first (3, 3) block of ``rotations`` (N, 3, 3) that is not a rotation."""
+    gram = rotations @ np.transpose(rotations, (0, 2, 1))
+    error = np.abs(gram - np.eye(3)).max(axis=(1, 2))
+    det = np.einsum("ij,ij->i", np.cross(rotations[:, 0], rotations[:, 1]), rotations[:, 2])
+    bad = (error > ROTATION_TOLERANCE) | (det < 0)
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise ParseError(path, f"the 3x3 part is not a rotation matrix (|R·Rᵀ − I| = {error[row]:.3g})",
+                         line=line_of_row(data, row), field="R")
+
+
+def _numeric_head_rows(head: str, limit: int = 20) -> list[list[float]]:
+    """Up to ``limit`` complete non-blank lines of ``head`` as float rows; [] if any is not numeric."""
+    lines = head.splitlines()
+    if lines and not head.endswith(("\n", "\r")) and len(lines) > 1:
+        lines = lines[:-1]  # the head may end mid-line
+    try:
+        return [[float(v) for v in ln.split()] for ln in lines if ln.strip()][:limit]
+    except ValueError:
+        return []
+
+
+def register(registry: Registry) -> None:
+    registry.add_parser(KittiParser)

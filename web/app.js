@@ -1,0 +1,87 @@
+// Minimal data-root browser: lists folders through /api/files, loads a file through
+// /api/trajectories and shows its summary. No build step; plain ES module.
+
+const listing = document.querySelector("#listing tbody");
+const crumbs = document.querySelector("#crumbs");
+const status = document.querySelector("#status");
+const summary = document.querySelector("#summary");
+const parserSelect = document.querySelector("#parser");
+
+async function getJSON(url, options) {
+  const response = await fetch(url, options);
+  const body = await response.json();
+  if (!response.ok) throw new Error(body.message || response.statusText);
+  return body;
+}
+
+function encodePath(path) {
+  return path.split("/").map(encodeURIComponent).join("/");
+}
+
+function humanSize(bytes) {
+  const units = ["B", "KiB", "MiB", "GiB"];
+  let i = 0;
+  while (bytes >= 1024 && i < units.length - 1) { bytes /= 1024; i++; }
+  return `${bytes.toFixed(i ? 1 : 0)} ${units[i]}`;
+}
+
+function cell(row, text, cls) {
+  const td = row.insertCell();
+  td.textContent = text;
+  if (cls) td.className = cls;
+  return td;
+}
+
+async function showFolder(path) {
+  const entries = await getJSON(`/api/files/${encodePath(path)}`);
+  crumbs.textContent = "/" + path;
+  listing.replaceChildren();
+  if (path) entries.unshift({ name: "..", type: "directory", size: 0, mtime: "" });
+  for (const entry of entries) {
+    const row = listing.insertRow();
+    const child = entry.name === ".." ? path.split("/").slice(0, -1).join("/")
+                                      : (path ? `${path}/${entry.name}` : entry.name);
+    row.className = entry.type === "directory" ? "dir" : "file";
+    const name = cell(row, entry.name + (entry.type === "directory" ? "/" : ""), "name");
+    cell(row, entry.type === "directory" ? "" : humanSize(entry.size), "size");
+    cell(row, entry.mtime ? entry.mtime.slice(0, 19).replace("T", " ") : "");
+    const actions = row.insertCell();
+    if (entry.type === "directory") {
+      name.addEventListener("click", () => showFolder(child).catch(fail));
+    } else {
+      const load = document.createElement("button");
+      load.textContent = "load";
+      load.addEventListener("click", () => loadTrajectory(child).catch(fail));
+      const raw = document.createElement("a");
+      raw.href = `/files/${encodePath(child)}`;
+      raw.textContent = "raw";
+      actions.append(load, " ", raw);
+    }
+  }
+}
+
+async function loadTrajectory(path) {
+  status.className = "";
+  status.textContent = `Loading ${path} …`;
+  const request = { path };
+  if (parserSelect.value) request.parser = parserSelect.value;
+  const result = await getJSON("/api/trajectories", {
+    method: "POST", headers: { "content-type": "application/json" }, body: JSON.stringify(request),
+  });
+  status.textContent = `${result.poses} poses (${result.parser}); poses JSON: /api/trajectories/${result.id}/poses`;
+  summary.textContent = JSON.stringify(result, null, 2);
+}
+
+function fail(error) {
+  status.className = "error";
+  status.textContent = error.message;
+}
+
+async function start() {
+  for (const parser of await getJSON("/api/parsers")) {
+    parserSelect.add(new Option(`${parser.name} (${parser.dataset})`, parser.name));
+  }
+  await showFolder("");
+}
+
+start().catch(fail);
