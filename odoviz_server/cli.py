@@ -135,9 +135,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         from odoviz_server.demo import default_demo_dir, generate
 
         bar = ProgressBar("demo data")
-        settings = settings.model_copy(update={"data_root": generate(default_demo_dir(), bar)}) \
-            if hasattr(settings, "model_copy") else settings
-        bar.done(f"ready at {settings.data_root}")
+        root = generate(default_demo_dir(settings.state_dir), bar)
+        bar.done(f"ready at {root}")
+        settings = settings.model_copy(update={"data_root": root})
     elif not args.data.is_dir():
         raise ConfError(f"--data {args.data}: not a directory")
     app = create_app(settings)

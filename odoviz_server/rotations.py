@@ -53,13 +53,13 @@ def matrix_to_wxyz(m: np.ndarray) -> np.ndarray:
                              (r[:, 1, 0] - r[:, 0, 1]) / t], 1)
         else:
             i = case - 1
-            j, l = (i + 1) % 3, (i + 2) % 3
-            t = np.sqrt(1 + r[:, i, i] - r[:, j, j] - r[:, l, l]) * 2
+            j, k2 = (i + 1) % 3, (i + 2) % 3
+            t = np.sqrt(1 + r[:, i, i] - r[:, j, j] - r[:, k2, k2]) * 2
             vec = np.empty((int(s.sum()), 3))
             vec[:, i] = t / 4
             vec[:, j] = (r[:, j, i] + r[:, i, j]) / t
-            vec[:, l] = (r[:, l, i] + r[:, i, l]) / t
-            w = (r[:, l, j] - r[:, j, l]) / t
+            vec[:, k2] = (r[:, k2, i] + r[:, i, k2]) / t
+            w = (r[:, k2, j] - r[:, j, k2]) / t
             q[s] = np.column_stack([w, vec])
     q *= np.where(q[:, :1] < 0, -1.0, 1.0)
     return q / np.linalg.norm(q, axis=1, keepdims=True)

@@ -89,8 +89,7 @@ def mutate(data: bytes, op: str, at: float, size: int, junk: bytes) -> bytes:
                               st.floats(0, 1), st.integers(1, 40), st.binary(min_size=1, max_size=20)),
                     min_size=1, max_size=3))
 def test_mutated_real_files_give_typed_errors(name, ops, tmp_path, shared_data):
-    if name not in REGISTRY.parsers:
-        pytest.skip(f"parser {name} not registered")
+    assert name in REGISTRY.parsers, f"parser {name} of SAMPLES is not registered (renamed?)"
     source, layout, keep = SAMPLES[name]
     data = b"\n".join((shared_data / source).read_bytes().split(b"\n")[:keep])
     for op in ops:

@@ -106,3 +106,9 @@ def test_every_hook_is_documented():
     doc = (ROOT / "docs" / "plugins.md").read_text()
     for hook in hooks:
         assert re.search(rf"`{hook}\b", doc), f"{hook} is not documented in docs/plugins.md"
+
+
+def test_every_builtin_parser_has_a_row_in_the_parser_docs(registry):
+    doc = (ROOT / "docs" / "parsers.md").read_text()
+    for name in registry.parsers:
+        assert f"| `{name}` |" in doc, f"parser {name} has no row in docs/parsers.md"

@@ -23,8 +23,9 @@ def generate(dest: Path, progress: Callable[[float, str], None] | None = None, *
     return _generate(dest, progress, images=images, workers=workers)
 
 
-def default_demo_dir() -> Path:
-    """Where the demo lives by default: ``$ODOVIZ_STATE_DIR`` or ``~/.cache/odoviz-server``, then ``demo-<version>``."""
+def default_demo_dir(state_dir: Path | None = None) -> Path:
+    """Where the demo lives by default: ``state_dir``, else ``$ODOVIZ_STATE_DIR``, else
+    ``~/.cache/odoviz-server``; then ``demo-<version>``."""
     from odoviz_server.demo.build import default_demo_dir as _default_demo_dir
 
-    return _default_demo_dir()
+    return _default_demo_dir(state_dir)

@@ -27,9 +27,10 @@ GENERATOR = "odoviz_server.demo"
 Progress = Callable[[float, str], None]
 
 
-def default_demo_dir() -> Path:
-    """``$ODOVIZ_STATE_DIR/demo-<version>``, or ``~/.cache/odoviz-server/demo-<version>`` without it."""
-    base = os.environ.get("ODOVIZ_STATE_DIR")
+def default_demo_dir(state_dir: Path | None = None) -> Path:
+    """``<state dir>/demo-<version>``; the state dir is ``state_dir`` when given, else
+    ``$ODOVIZ_STATE_DIR``, else ``~/.cache/odoviz-server``."""
+    base = state_dir if state_dir is not None else os.environ.get("ODOVIZ_STATE_DIR")
     state = Path(base).expanduser() if base else Path.home() / ".cache" / "odoviz-server"
     return state / f"demo-{scenes.DEMO_VERSION}"
 
@@ -44,11 +45,12 @@ def read_marker(dest: Path) -> dict[str, Any] | None:
 
 
 def is_complete(dest: Path, images: bool = True) -> bool:
-    """Whether ``dest`` holds a finished demo of this generator version, seed and ``images`` option."""
+    """Whether ``dest`` holds a finished demo of this generator version and seed, with images when
+    ``images`` (a demo with images also serves a request without them)."""
     marker = read_marker(dest)
     return marker is not None and marker.get("generator") == GENERATOR and \
         marker.get("version") == scenes.DEMO_VERSION and marker.get("seed") == scenes.SEED and \
-        marker.get("images") == images
+        marker.get("images") in ((True,) if images else (True, False))
 
 
 def generate(dest: Path, progress: Progress | None = None, *, images: bool = True,
@@ -97,6 +99,9 @@ def _check_replaceable(dest: Path) -> None:
 
 def _install(tmp: Path, dest: Path, images: bool) -> None:
     """Rename the finished ``tmp`` to ``dest``, moving an older demo out of the way first."""
+    if is_complete(dest, images):  # another process finished the same demo meanwhile
+        shutil.rmtree(tmp, ignore_errors=True)
+        return
     old = None
     if dest.exists():
         old = Path(tempfile.mkdtemp(prefix=f".{dest.name}.old-", dir=dest.parent))
@@ -116,6 +121,19 @@ def _install(tmp: Path, dest: Path, images: bool) -> None:
 def build_into(root: Path, report: Progress, *, images: bool = True, workers: int | None = None
                ) -> dict[str, Any]:
     """Write every dataset of the demo under ``root`` (an existing, empty folder); return its contents summary."""
+    worlds, batches, contents = write_text_files(root, report)
+    if images:
+        total = pool.render_all(root, worlds, batches, lambda done, all_: report(
+            0.15 + 0.84 * done / all_, f"rendered {done} of {all_} images"), workers)
+        contents["images_written"] = total
+    return contents
+
+
+def write_text_files(root: Path, report: Progress | None = None
+                     ) -> tuple[dict[str, World], list[ImageBatch], dict[str, Any]]:
+    """Write every text file of the demo under ``root`` and the README; return the worlds, the image
+    batches still to render, and a summary of the contents."""
+    report = report or (lambda fraction, message: None)
     rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(scenes.SEED).spawn(10)]
     report(0.0, "building the worlds")
     oxford = scenes.oxford_scene(rngs[0])
@@ -139,11 +157,7 @@ def build_into(root: Path, report: Progress, *, images: bool = True, workers: in
         batches.extend(made)
         contents[name] = {"images": sum(len(b.paths) for b in made)}
     (root / "README.txt").write_text(README, encoding="utf-8")
-    if images:
-        total = pool.render_all(root, worlds, batches, lambda done, all_: report(
-            0.15 + 0.84 * done / all_, f"rendered {done} of {all_} images"), workers)
-        contents["images_written"] = total
-    return contents
+    return worlds, batches, contents
 
 
 def _robotcar_batch(run: robotcar.Run, trav: scenes.Traversal, seed: int) -> ImageBatch:

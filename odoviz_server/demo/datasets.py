@@ -51,7 +51,8 @@ class ImageBatch:
 # -- KITTI ----------------------------------------------------------------------------------------
 
 def kitti_part(root: Path, scene: Scene, rng: np.random.Generator, seed: int) -> list[ImageBatch]:
-    """``kitti/poses/00.txt``, ``kitti/sequences/00/times.txt``; images ``image_2/NNNNNN.png``."""
+    """``kitti/poses/00.txt``, ``kitti/sequences/00/times.txt``; images ``image_2/`` (colour) and
+    ``image_0/`` (grey) ``NNNNNN.png``."""
     drive = make_drive(scene.route, [], v_max=9.0, a_lat=2.5)
     n = int(drive.duration_s // scenes.KITTI_PERIOD_S) + 1
     t_s = np.arange(n) * scenes.KITTI_PERIOD_S + rng.normal(0, 2e-4, n)
@@ -60,8 +61,11 @@ def kitti_part(root: Path, scene: Scene, rng: np.random.Generator, seed: int) ->
     poses = sample_drive(drive, t_s)
     writers.write_kitti_poses(root / "kitti" / "poses" / "00.txt", kitti_relative_poses(poses.xy_m, poses.heading_rad))
     writers.write_kitti_times(root / "kitti" / "sequences" / "00" / "times.txt", t_s)
-    paths = tuple(f"kitti/sequences/00/image_2/{i:06d}.png" for i in range(n))
-    return [ImageBatch("kitti", scenes.KITTI_CAMERA, scenes.DAY, "png", poses.xy_m, poses.heading_rad, paths, seed)]
+    # image_2 is the left colour camera; image_0, the grey camera beside it (the poses' camera 0),
+    # is the same view in grey (the 6 cm between them is below a pixel at this size).
+    return [ImageBatch("kitti", scenes.KITTI_CAMERA, scenes.DAY, encoding, poses.xy_m, poses.heading_rad,
+                       tuple(f"kitti/sequences/00/{folder}/{i:06d}.png" for i in range(n)), seed)
+            for folder, encoding in (("image_2", "png"), ("image_0", "png_grey"))]
 
 
 def kitti_relative_poses(xy_m: np.ndarray, heading_rad: np.ndarray) -> np.ndarray:

@@ -144,13 +144,11 @@ def sample_drive(drive: Drive, t_s: np.ndarray, lateral: Lateral = Lateral()) ->
 
 
 def smooth_noise(rng: np.random.Generator, n: int, sigma: float, corr_samples: float) -> np.ndarray:
-    """(n,) zero-mean noise of standard deviation about ``sigma`` correlated over ``corr_samples`` samples
-    (a first-order Gauss-Markov process, like slowly wandering GPS error)."""
-    a = float(np.exp(-1.0 / max(corr_samples, 1.0)))
-    white = rng.normal(0.0, sigma * np.sqrt(1 - a * a), n)
-    out = np.empty(n)
-    acc = float(rng.normal(0.0, sigma))
-    for i in range(n):
-        acc = a * acc + white[i]
-        out[i] = acc
-    return out
+    """(n,) zero-mean noise of standard deviation ``sigma`` that wanders smoothly over about
+    ``corr_samples`` samples, like the error of a filtered GPS/INS solution: white noise convolved
+    with a Gaussian kernel, so neither the values nor their differences jump between samples."""
+    width = max(corr_samples / 2.0, 0.5)
+    half = int(np.ceil(3 * width))
+    kernel = np.exp(-0.5 * (np.arange(-half, half + 1) / width) ** 2)
+    x = np.convolve(rng.normal(0.0, 1.0, n + 2 * half), kernel / np.linalg.norm(kernel), mode="valid")
+    return x * sigma

@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from odoviz_server.demo.world import Boxes, World
+from odoviz_server.demo.world import CANOPY, HEDGE, Boxes, World
 
 #: Corner indices of the six faces of a box (see :meth:`Boxes.corners`): four sides, top, bottom.
 FACES = np.array([[0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7], [4, 5, 6, 7], [0, 3, 2, 1]])
@@ -130,7 +130,6 @@ def _condition_colours(boxes: Boxes, cond: Condition) -> np.ndarray:
     rgb = grey + (rgb - grey) * cond.saturation
     rgb = rgb * np.asarray(cond.tint)
     if cond.snow:
-        from odoviz_server.demo.world import CANOPY, HEDGE
         leafy = np.isin(boxes.kind, (CANOPY, HEDGE))
         rgb[leafy] = 0.45 * rgb[leafy] + 0.55 * 235.0
     return rgb
@@ -272,10 +271,13 @@ class Renderer:
         gain = 1.0 + float(rng.normal(0.0, self.cond.exposure_jitter))
         out = np.clip(img.astype(np.float32) * gain, 0, 255).astype(np.uint8)
         if self.cond.snow:
+            # 2×2 flakes on even pixels: a whole Bayer cell, so they stay white once demosaiced.
             h, w = out.shape[:2]
             n = max(w * h // 400, 1)
-            ys, xs = rng.integers(0, h, n), rng.integers(0, w, n)
-            out[ys, xs] = 245
+            ys, xs = 2 * rng.integers(0, h // 2, n), 2 * rng.integers(0, w // 2, n)
+            for dy in (0, 1):
+                for dx in (0, 1):
+                    out[ys + dy, xs + dx] = 245
         return out
 
 
@@ -305,11 +307,15 @@ def bayer_gbrg(rgb: np.ndarray) -> np.ndarray:
 
 
 def encode(rgb: np.ndarray, encoding: str) -> bytes:
-    """The bytes of the image file: ``"bayer_png"`` (GBRG raw, single channel), ``"png"`` or ``"jpg"``."""
+    """The bytes of the image file: ``"bayer_png"`` (GBRG raw, single channel), ``"png"`` (colour),
+    ``"png_grey"`` or ``"jpg"``."""
     if encoding == "bayer_png":
         ok, buf = cv2.imencode(".png", bayer_gbrg(rgb), [cv2.IMWRITE_PNG_COMPRESSION, 3])
     elif encoding == "png":
         ok, buf = cv2.imencode(".png", rgb[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    elif encoding == "png_grey":
+        grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        ok, buf = cv2.imencode(".png", grey, [cv2.IMWRITE_PNG_COMPRESSION, 3])
     elif encoding == "jpg":
         ok, buf = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
     else:

@@ -87,12 +87,13 @@ def _ins(drive: Drive, trav: Traversal, rng: np.random.Generator) -> dict[str, n
     t_us = trav.start_us + np.arange(n, dtype=np.int64) * scenes.INS_PERIOD_US + rng.integers(0, 3, n)
     t_s = (t_us - trav.start_us) / 1e6
     poses = sample_drive(drive, t_s, trav.lateral)
-    noise = np.column_stack([smooth_noise(rng, n, 0.12, 150) for _ in range(2)])
-    up = scenes.terrain_m(poses.xy_m) + smooth_noise(rng, n, 0.6, 1500)  # INS altitude wanders slowly
-    enu = np.column_stack([poses.xy_m + noise, up])
+    true_enu = np.column_stack([poses.xy_m, scenes.terrain_m(poses.xy_m)])
+    # The INS solution wanders slowly about the truth (the altitude more than the position).
+    err = np.column_stack([smooth_noise(rng, n, sd, 500) for sd in (0.12, 0.12, 0.6)])
+    enu = true_enu + err
     lla = enu_to_lla(enu, scenes.OXFORD_ORIGIN_LLA)
     easting, northing, _ = lla_to_utm(lla[:, 0], lla[:, 1], scenes.UTM_EPSG_30N)
-    vel = np.gradient(enu, t_s, axis=0)
+    vel = np.gradient(true_enu, t_s, axis=0) + np.column_stack([smooth_noise(rng, n, 0.01, 25) for _ in range(3)])
     roll, pitch = _attitude(poses)
     bias = trav.mount_rpy
     rpy = np.column_stack([

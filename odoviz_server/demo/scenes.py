@@ -176,7 +176,7 @@ NEW_COLLEGE_ROADS = [(0, 1), (1, 2), (2, 3), (3, 4), (4, 1)]
 NEW_COLLEGE_CAMERA = Camera(width=160, height=120, fx=120.0, height_m=1.0)
 NEW_COLLEGE_CONDITION = OVERCAST
 NEW_COLLEGE_STEP_M = 0.75       # one image every 0.75 m, cameras alternating right / left
-NEW_COLLEGE_LOOK_DEG = 70.0     # each camera looks this far to its side of the walking direction
+NEW_COLLEGE_LOOK_DEG = 50.0     # each camera looks this far to its side of the walking direction
 NEW_COLLEGE_NO_FIX = 24         # the last images have no position (NaN NaN), as in the real file
 NEW_COLLEGE_OFFSET_M = (480.0, -690.0)  # the file's x, y = east, north + this
 

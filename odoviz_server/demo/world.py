@@ -188,16 +188,6 @@ def route_edges(order: Sequence[int]) -> list[tuple[int, int]]:
     return list(seen)
 
 
-def distance_to_segments(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
-    """(N,) distance from each of ``points`` (N, 2) to the nearest of ``segments`` (E, 2, 2), metres."""
-    a, b = segments[:, 0], segments[:, 1]
-    ab = b - a
-    rel = points[:, None, :] - a[None]
-    t = np.clip(np.einsum("nei,ei->ne", rel, ab) / np.maximum(np.einsum("ei,ei->e", ab, ab), 1e-12), 0, 1)
-    nearest = a[None] + t[..., None] * ab[None]
-    return np.linalg.norm(points[:, None, :] - nearest, axis=-1).min(axis=1)
-
-
 def build_world(name: str, roads_m: np.ndarray, rng: np.random.Generator, *, road_half_m: float = 4.0,
                 density: float = 1.0, style: str = "town") -> World:
     """Landmarks along both sides of every road segment of ``roads_m`` (E, 2, 2).

@@ -69,12 +69,12 @@ def write_timestamps(path: Path, t_us: np.ndarray, chunk: np.ndarray) -> None:
 
 def write_kitti_poses(path: Path, poses_3x4: np.ndarray) -> None:
     """KITTI ``poses/NN.txt``: (N, 3, 4) [R|t] row-major, 12 ``%e`` floats per line, single spaces."""
-    _write(path, [" ".join("%e" % v for v in row) for row in poses_3x4.reshape(-1, 12).tolist()])
+    _write(path, [" ".join(f"{v:e}" for v in row) for row in poses_3x4.reshape(-1, 12).tolist()])
 
 
 def write_kitti_times(path: Path, t_s: np.ndarray) -> None:
     """KITTI ``sequences/NN/times.txt``: one ``%e`` seconds value per line."""
-    _write(path, ["%e" % t for t in t_s.tolist()])
+    _write(path, [f"{t:e}" for t in t_s.tolist()])
 
 
 def write_new_college_coordinates(path: Path, names: Sequence[str], xy_m: np.ndarray) -> None:
