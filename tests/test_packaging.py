@@ -7,13 +7,21 @@ import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_wheel_contains_the_mapped_folders(tmp_path):
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("wheel")
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                    "-w", str(tmp_path), str(ROOT)], check=True, capture_output=True)
-    (wheel,) = tmp_path.glob("odoviz_server-*.whl")
+                    "-w", str(out), str(ROOT)], check=True, capture_output=True)
+    (built,) = out.glob("odoviz_server-*.whl")
+    return built
+
+
+def test_wheel_contains_the_mapped_folders(wheel: Path) -> None:
     names = set(zipfile.ZipFile(wheel).namelist())
     for parser in (ROOT / "parsers").glob("*.py"):
         assert f"odoviz_server/parsers/{parser.name}" in names
@@ -23,6 +31,27 @@ def test_wheel_contains_the_mapped_folders(tmp_path):
     assert not any(n.startswith(("parsers/", "plugins/", "web/")) for n in names), "bare top-level packages"
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     assert "odoviz = odoviz_server.cli:main" in zipfile.ZipFile(wheel).read(entry_points).decode()
+
+
+def test_the_installed_wheel_finds_its_parsers_and_web_files(wheel: Path, tmp_path: Path) -> None:
+    """Import from the unpacked wheel only: -S skips site-packages' .pth files, so the editable
+    install of this checkout cannot answer instead."""
+    target = tmp_path / "site"
+    zipfile.ZipFile(wheel).extractall(target)
+    site_dirs = [p for p in sys.path if p.endswith("site-packages")]
+    code = (
+        "import sys; sys.path[:0] = " + repr([str(target), *site_dirs]) + "\n"
+        "import odoviz_server, importlib\n"
+        "from odoviz_server.registry import build_registry\n"
+        "r = build_registry(use_entry_points=False)\n"
+        "web = importlib.import_module('odoviz_server.web').__file__\n"
+        "print(odoviz_server.__file__, web, ','.join(sorted(r.parsers)))\n"
+    )
+    out = subprocess.run([sys.executable, "-S", "-c", code], capture_output=True, text=True, check=True).stdout
+    module_file, web_file, parsers = out.split()
+    assert module_file.startswith(str(target)) and web_file.startswith(str(target))
+    assert (Path(web_file).parent / "index.html").is_file()
+    assert set(parsers.split(",")) == {p.stem for p in (ROOT / "parsers").glob("[!_]*.py")}
 
 
 def test_console_script_runs():
