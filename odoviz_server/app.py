@@ -10,9 +10,10 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from odoviz_server import __version__
-from odoviz_server.api import files, parsers, plugins, trajectories
+from odoviz_server.api import curation, files, parsers, plugins, trajectories
 from odoviz_server.api.errors import install_error_handlers
 from odoviz_server.errors import NotFoundError
+from odoviz_server.memo import Memo
 from odoviz_server.registry import Registry, build_registry
 from odoviz_server.settings import Settings
 from odoviz_server.store import TrajectoryStore
@@ -38,8 +39,9 @@ def create_app(settings: Settings, registry: Registry | None = None) -> FastAPI:
     app.state.registry = registry
     app.state.store = TrajectoryStore(registry, settings.cache_dir, data_root=settings.data_root,
                                       memory_items=settings.memory_trajectories)
+    app.state.memo = Memo()
     install_error_handlers(app)
-    for module in (files, parsers, plugins, trajectories):
+    for module in (files, parsers, plugins, trajectories, curation):
         app.include_router(module.router)
     plugins.mount_plugin_routers(app, registry)
     mount_web_ui(app)

@@ -1,4 +1,5 @@
-"""The ``odoviz`` command line: serve, parsers, info, parse, demo.
+"""The ``odoviz`` command line: serve, parsers, info, parse, demo; the curation commands sample,
+match and locations live in ``cli_curation.py``.
 
 Errors print one line and exit non-zero (2 for bad input, 1 for a bug); ``--debug`` shows the
 traceback. This is the only place where exceptions become exit codes.
@@ -7,9 +8,7 @@ traceback. This is the only place where exceptions become exit codes.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import Any, TextIO
 import orjson
 
 from odoviz_server import __version__
+from odoviz_server.atomic import write_atomic
 from odoviz_server.errors import ConfError, OdovizError
 
 EXIT_BAD_INPUT = 2
@@ -111,6 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", parents=[common], help="write the demo data root into DIR")
     demo.add_argument("dir", type=Path)
     demo.set_defaults(command=cmd_demo)
+    from odoviz_server.cli_curation import add_curation_commands  # it imports this module's helpers
+
+    add_curation_commands(sub, common)
     return top
 
 
@@ -216,21 +219,6 @@ def format_summary(summary: dict[str, Any]) -> list[str]:
     return [f"{k:<{width}}  {fmt(summary[k])}" for k in keys if k in summary]
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temp file in the same folder, so a crash never leaves a
-    half-written file under the final name."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _settings(args: argparse.Namespace, data_root: Path | None = None) -> Any:
     from odoviz_server.settings import settings_from_env
 
@@ -253,18 +241,28 @@ def _registry(args: argparse.Namespace) -> Any:
     return build_registry(args.plugins_dir)
 
 
-def _open(args: argparse.Namespace) -> Any:
+def make_store(args: argparse.Namespace) -> Any:
+    """A trajectory store on the state dir's cache, with the command's plugins."""
     from odoviz_server.store import TrajectoryStore
 
-    if not args.file.exists():
-        raise OdovizError(f"{args.file}: no such file")
+    return TrajectoryStore(_registry(args), Path(_settings(args).state_dir) / "cache")
+
+
+def open_file(args: argparse.Namespace, store: Any, path: Path) -> Any:
+    """Load ``path`` through ``store`` (cached) with the command's --parser and --conf, showing progress."""
+    if not path.exists():
+        raise OdovizError(f"{path}: no such file")
     conf = _parse_conf(args.conf)
-    settings = _settings(args)
-    store = TrajectoryStore(_registry(args), Path(settings.state_dir) / "cache")
-    bar = ProgressBar(f"parse {args.file.name}")
-    loaded = store.open(args.file.resolve(), args.parser, conf, bar)
+    bar = ProgressBar(f"parse {path.name}")
+    # absolute(), not resolve(): a run folder may link its ins.csv, and the parser looks for the
+    # run's other files (stereo.timestamps, times.txt) beside the path as given.
+    loaded = store.open(path.absolute(), args.parser, conf, bar)
     bar.done("from cache" if loaded.from_cache else f"{len(loaded.trajectory)} poses")
     return loaded
+
+
+def _open(args: argparse.Namespace) -> Any:
+    return open_file(args, make_store(args), args.file)
 
 
 def _parse_conf(text: str | None) -> dict[str, Any] | None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -99,6 +99,9 @@ class Parser(ABC):
     default_conf: ClassVar[Mapping[str, Any]] = {}
     default_offsets: ClassVar[Offsets] = Offsets()
     default_sampling: ClassVar[SamplingDefaults] = SamplingDefaults(every_m=10.0)
+    #: The two position axes spanning the ground plane (distances ignore the third): x-y for ENU
+    #: frames, x-z for KITTI's camera frame.
+    ground_axes: ClassVar[tuple[int, int]] = (0, 1)
 
     @classmethod
     @abstractmethod
@@ -117,6 +120,14 @@ class Parser(ABC):
         Raises:
             ParseError: naming the file, line and reason for anything malformed.
         """
+
+    @classmethod
+    def companions(cls, path: Path, conf: Mapping[str, Any]) -> Sequence[Path]:
+        """Other files or folders whose state changes what :meth:`load` returns for ``path``
+        (e.g. RobotCar's ``stereo.timestamps`` or image folder, KITTI's ``times.txt``), listed
+        whether they exist or not. The cache key covers their existence, size and mtime, so
+        adding, changing or removing one of them is noticed."""
+        return ()
 
     def image_path(self, trajectory: Trajectory, index: int, camera: str) -> Path | None:
         """Absolute path where the image of pose ``index`` (0-based position in ``trajectory``) for

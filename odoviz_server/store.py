@@ -20,7 +20,6 @@ import json
 import logging
 import os
 import struct
-import tempfile
 import threading
 import zipfile
 import zlib
@@ -33,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from odoviz_server.atomic import atomic_file
 from odoviz_server.errors import ConfError, NotFoundError, OdovizError
 from odoviz_server.parser import Parser, Progress, no_progress
 from odoviz_server.paths import relative_to_root
@@ -105,9 +105,25 @@ def canonical_json(value: Any) -> str:
     return json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
 
 
-def cache_key(source: SourceStamp, parser: type[Parser], conf: dict[str, Any]) -> str:
-    """First 16 hex digits of sha256 over file identity, parser name and version, and canonical conf."""
-    material = canonical_json([source.realpath, source.size, source.mtime_ns, parser.name, parser.version, conf])
+def companion_stamps(path: Path, parser: type[Parser], conf: dict[str, Any]) -> list[list[Any]]:
+    """[path, size, mtime_ns] of each of the parser's companion files or folders of ``path``
+    (size and mtime None when absent), so that a sidecar added, changed or removed changes the key."""
+    stamps: list[list[Any]] = []
+    for companion in parser.companions(path, conf):
+        try:
+            st = os.stat(companion)
+            stamps.append([str(companion), st.st_size, st.st_mtime_ns])
+        except OSError:
+            stamps.append([str(companion), None, None])
+    return stamps
+
+
+def cache_key(source: SourceStamp, parser: type[Parser], conf: dict[str, Any],
+              companions: list[list[Any]] | None = None) -> str:
+    """First 16 hex digits of sha256 over file identity, parser name and version, canonical conf,
+    and the companion stamps (see :func:`companion_stamps`)."""
+    material = canonical_json([source.realpath, source.size, source.mtime_ns, parser.name, parser.version, conf,
+                               companions or []])
     return hashlib.sha256(material.encode()).hexdigest()[:16]
 
 
@@ -158,7 +174,7 @@ class TrajectoryStore:
         # Detect on the path as the user named it: its folders (e.g. "kitti/poses") carry the keywords.
         parser_cls = self.registry.parser(parser) if parser else self.registry.detect(path)
         resolved = parser_cls.resolve_conf(conf)
-        key = cache_key(source, parser_cls, resolved)
+        key = cache_key(source, parser_cls, resolved, companion_stamps(path, parser_cls, resolved))
         hit = self._from_memory(key)
         if hit is None:
             with self._locked(key):
@@ -280,16 +296,8 @@ def write_entry(target: Path, key: str, trajectory: Trajectory, summary: dict[st
     arrays, meta = _to_arrays(trajectory)
     meta.update(format=CACHE_FORMAT, key=key, summary=summary)
     arrays[META_ENTRY] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, allow_pickle=False, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(target, fsync=True) as f:
+        np.savez(f, allow_pickle=False, **arrays)
 
 
 def read_entry(source: Path, key: str) -> tuple[Trajectory, dict[str, Any]]:

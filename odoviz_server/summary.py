@@ -21,8 +21,7 @@ def summarize(trajectory: Trajectory, parser: type[Parser]) -> dict[str, Any]:
     ok = t.valid
     positions = t.positions_xyz_m[ok]
     gps = t.gps_lla[ok] if t.gps_lla is not None else None
-    ground = getattr(parser, "ground_axes", (0, 1))
-    length = path_length_m(positions, gps, ground) if len(positions) > 1 else 0.0
+    length = path_length_m(positions, gps, parser.ground_axes) if len(positions) > 1 else 0.0
     times = t.timestamps_s
     return {
         "parser": parser.name,

@@ -395,6 +395,14 @@ class RobotCarParser(Parser):
         """Keys and types as in :meth:`Parser.resolve_conf`, then values (see :func:`check_conf`)."""
         return check_conf(cls.name, super().resolve_conf(conf), cls.cameras)
 
+    @classmethod
+    def companions(cls, path: Path, conf: Mapping[str, Any]) -> Sequence[Path]:
+        """The image timestamps file and image folder of the chosen camera (where poses come from)."""
+        if conf.get("poses_at") == "records" or "camera" not in conf:
+            return ()
+        run = run_dir(path, path.parent.name)
+        return (timestamps_file(run, conf["camera"]), run / CAMERA_DIRS[conf["camera"]])
+
     def image_root(self, trajectory: Trajectory, camera: str) -> Path | None:
         """The run folder (image names are relative to it), from the first source file."""
         if not trajectory.meta.source_files:

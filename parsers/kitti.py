@@ -11,7 +11,7 @@ cameras ``cam_0`` … ``cam_3``.
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -99,6 +99,11 @@ class KittiParser(Parser):
         require_increasing(times_file, data, times, "time_s")
         return times, times_file, []
 
+    @classmethod
+    def companions(cls, path: Path, conf: Mapping[str, Any]) -> Sequence[Path]:
+        """Every place a times file may be (the first existing one is used)."""
+        return times_candidates(path)
+
     def image_root(self, trajectory: Trajectory, camera: str) -> Path | None:
         if camera not in CAMERAS or not trajectory.meta.source_files:
             return None
@@ -129,18 +134,20 @@ def kitti_root(poses: Path) -> Path:
     return poses.parent.parent if poses.parent.name == "poses" else poses.parent
 
 
-def find_times_file(poses: Path) -> Path | None:
-    """The first existing times file of ``poses`` among the known layouts, or None.
-
-    Tried in order: ``sequences/NN/times.txt`` (the official layout), ``time/NN.txt`` and
-    ``times/NN.txt`` beside ``poses/``, then siblings ``<name>_times.txt``, ``NN_times.txt``
-    and ``times.txt``.
-    """
+def times_candidates(poses: Path) -> list[Path]:
+    """Where the times file of ``poses`` may be, in the order tried: ``sequences/NN/times.txt``
+    (the official layout), ``time/NN.txt`` and ``times/NN.txt`` beside ``poses/``, then siblings
+    ``<name>_times.txt``, ``NN_times.txt`` and ``times.txt``."""
     root, seq = kitti_root(poses), sequence_id(poses)
     candidates = [root / "sequences" / seq / "times.txt", root / "time" / f"{seq}.txt",
                   root / "times" / f"{seq}.txt", poses.with_name(f"{poses.stem}_times.txt"),
                   poses.with_name(f"{seq}_times.txt"), poses.with_name("times.txt")]
-    return next((c for c in candidates if c.is_file() and c != poses), None)
+    return [c for c in candidates if c != poses]
+
+
+def find_times_file(poses: Path) -> Path | None:
+    """The first existing times file of ``poses`` among :func:`times_candidates`, or None."""
+    return next((c for c in times_candidates(poses) if c.is_file()), None)
 
 
 def _require_rotations(path: Path, data: bytes, rotations: np.ndarray) -> None:

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +113,13 @@ class StLuciaParser(Parser):
                               source_files=tuple(str(f) for f in files), origin_lla=origin,
                               frame=f"positions: ENU metres about origin_lla; {NED_BODY}",
                               pose_source=pose_source, notes=tuple(notes))
+
+    @classmethod
+    def companions(cls, path: Path, conf: Mapping[str, Any]) -> Sequence[Path]:
+        """The run folder (a camera log appearing changes "auto") and the camera logs in it."""
+        if conf.get("camera_log") == "none":
+            return ()
+        return (path.parent, *sorted(path.parent.glob(CAMERA_LOG_GLOB)))
 
     def image_root(self, trajectory: Trajectory, camera: str) -> Path | None:
         if camera not in CAMERAS or not trajectory.meta.source_files:

@@ -381,3 +381,23 @@ def test_read_npz_refuses_short_members() -> None:
     blob[at:at + 7] = b"(9000,)"
     with pytest.raises(OdovizError, match="past the end|CRC mismatch"):
         read_npz(bytes(blob))
+
+
+def test_a_companion_file_added_later_is_noticed(tmp_path: Path) -> None:
+    """KITTI poses opened without a times file, then with one: the second open must not be served
+    the first's cached, index-timed trajectory (the key covers the parser's companion files)."""
+    from odoviz_server.registry import build_registry
+
+    root = tmp_path / "data" / "kitti"
+    (root / "poses").mkdir(parents=True)
+    pose = "1 0 0 {x} 0 1 0 0 0 0 1 {z}\n"
+    (root / "poses" / "00.txt").write_text("".join(pose.format(x=0, z=i) for i in range(5)))
+    store = TrajectoryStore(build_registry(use_entry_points=False), tmp_path / "cache", data_root=tmp_path / "data")
+    first = store.open(root / "poses" / "00.txt")
+    assert first.trajectory.timestamps_s.tolist() == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4])
+    (root / "sequences" / "00").mkdir(parents=True)
+    (root / "sequences" / "00" / "times.txt").write_text("".join(f"{t}\n" for t in (0.0, 1.0, 2.0, 3.0, 4.0)))
+    second = TrajectoryStore(build_registry(use_entry_points=False), tmp_path / "cache",
+                             data_root=tmp_path / "data").open(root / "poses" / "00.txt")
+    assert second.id != first.id and not second.from_cache
+    assert second.trajectory.timestamps_s.tolist() == [0.0, 1.0, 2.0, 3.0, 4.0]

@@ -11,6 +11,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
+from odoviz_server.memo import Memo
 from odoviz_server.registry import Registry
 from odoviz_server.settings import Settings
 from odoviz_server.store import TrajectoryStore
@@ -34,6 +35,13 @@ def get_store(request: Request) -> TrajectoryStore:
     return store
 
 
+def get_memo(request: Request) -> Memo:
+    """Values derived from loaded trajectories (sampling prefix sums, dense matches)."""
+    memo: Memo = request.app.state.memo
+    return memo
+
+
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 RegistryDep = Annotated[Registry, Depends(get_registry)]
 StoreDep = Annotated[TrajectoryStore, Depends(get_store)]
+MemoDep = Annotated[Memo, Depends(get_memo)]
