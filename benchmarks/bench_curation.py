@@ -140,10 +140,10 @@ def bench_growth(sizes: list[int], runs: int) -> None:
         every = np.arange(n)
         cells = [f"{n:,}", f"{steps.cum_m[-1] / 1e3:.0f}", f"{len(queries):,}"]
         timed: list[tuple[str, Callable[[], object]]] = [
-            ("sampling", lambda: adaptive_sample(a, EVERY_M, EVERY_DEG)),
-            ("sample_steps", lambda: sample_steps(steps, EVERY_M, EVERY_DEG)),
-            ("sampled vs all", lambda: match_poses(a, queries, b)),
-            ("all vs all", lambda: match_poses(a, every, b)),
+            ("sampling", lambda a=a: adaptive_sample(a, EVERY_M, EVERY_DEG)),
+            ("sample_steps", lambda s=steps: sample_steps(s, EVERY_M, EVERY_DEG)),
+            ("sampled vs all", lambda a=a, b=b, q=queries: match_poses(a, q, b)),
+            ("all vs all", lambda a=a, b=b, q=every: match_poses(a, q, b)),
         ]
         for label, fn in timed:
             cells.append(report(f"  {n:,} poses, {label}", time_it(fn, k)))

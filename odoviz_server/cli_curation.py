@@ -11,14 +11,10 @@ import argparse
 import math
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from odoviz_server.cli import ProgressBar, make_store, open_file
 from odoviz_server.errors import ConfError
-
-if TYPE_CHECKING:
-    import numpy as np
-
 
 #: CLI option -> MatchParams key (Eq. 3.1).
 MATCH_OPTIONS = {"alpha": "alpha", "beta": "beta", "tau_loss": "tau_loss", "tau_beta_d_m": "tau_beta_d_m",
@@ -81,21 +77,22 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_sample(args: argparse.Namespace) -> int:
-    from odoviz_server.exports import sampled_poses_record, write_export
+    from odoviz_server import curation
+    from odoviz_server.exports import write_export
 
-    store = make_store(args)
-    trav = _open_traversal(args, store, args.file)
-    kept, params = _sample(trav, args)
-    write_export(args.out, sampled_poses_record(trav, kept, params, _base(args)))
-    print(f"{args.file}: kept {len(kept)} of {len(trav.trajectory)} poses "
-          f"(every {params['every_m']:g} m / {_deg(params['every_deg'])} deg) -> {args.out}")
+    trav = _open_traversal(args, make_store(args), args.file)
+    sampled = _sample(trav, args)
+    write_export(args.out, curation.sampled_export(trav, sampled, _base(args)))
+    print(f"{args.file}: kept {len(sampled.indices)} of {len(trav.trajectory)} poses "
+          f"(every {sampled.every_m:g} m / {_deg(sampled.every_deg)} deg) -> {args.out}")
     return 0
 
 
 def cmd_match(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from odoviz_server.exports import correspondences_record, write_export
+    from odoviz_server import curation
+    from odoviz_server.exports import write_export
 
     params = _match_params(args)
     store = make_store(args)
@@ -104,10 +101,13 @@ def cmd_match(args: argparse.Namespace) -> int:
     if args.all:
         queries, sampling = np.flatnonzero(reference.trajectory.valid), {"all": True}
     else:
-        queries, sampling = _sample(reference, args)
-    matches = _match(reference, queries, targets, params)
-    settings = {"sampling": sampling, "matching": params.to_dict(), "camera": args.camera}
-    write_export(args.out, correspondences_record(reference, targets, matches, settings, _base(args), args.camera))
+        sampled = _sample(reference, args)
+        queries, sampling = sampled.indices, sampled.settings
+    bar = ProgressBar("match")
+    matches = curation.match(reference, queries, targets, params, bar)
+    bar.done(f"{len(queries)} queries x {len(targets)} traversals")
+    write_export(args.out, curation.correspondences_export(reference, targets, matches, sampling, params,
+                                                           args.camera, _base(args)))
     for path, m in zip(args.refs, matches, strict=True):
         print(f"{path}: {int(m.matched.sum())} of {len(queries)} queries matched")
     print(f"wrote correspondences to {args.out}", file=sys.stderr)
@@ -115,31 +115,24 @@ def cmd_match(args: argparse.Namespace) -> int:
 
 
 def cmd_locations(args: argparse.Namespace) -> int:
-    import numpy as np
+    from odoviz_server import curation
+    from odoviz_server.exports import write_export
 
-    from odoviz_server.exports import default_camera, image_paths, location_classes_record, write_export
-    from odoviz_server.locations import build_location_classes, check_count, discretise
-
-    d_loc, theta_loc = _number("--d-loc", args.d_loc), _number("--theta-loc", args.theta_loc)
-    g_plus, g_minus = _integer("--g-plus", args.g_plus), _integer("--g-minus", args.g_minus)
-    check_count("g_minus", g_minus, 0)
     params = _match_params(args)
     store = make_store(args)
     reference = _open_traversal(args, store, args.ref)
     targets = [_open_traversal(args, store, p) for p in args.others]
-    axes = reference.parser.ground_axes
-    ids = discretise(reference.trajectory, d_loc, theta_loc, axes)
-    matches = _match(reference, np.flatnonzero(reference.trajectory.valid), targets, params)
-    traversals = [reference, *targets]
-    cameras = [default_camera(t, args.camera) for t in traversals]
-    classes = build_location_classes(ids, matches, image_paths(traversals, cameras, _base(args)), g_plus)
-    settings = {"d_loc_m": d_loc, "theta_loc_deg": theta_loc, "g_plus": g_plus, "g_minus": g_minus,
-                "matching": params.to_dict(), "camera": args.camera}
-    write_export(args.out, location_classes_record(reference, targets, ids, classes, settings, _base(args), cameras))
-    items = int(classes.sizes().sum())
-    print(f"{args.ref}: {classes.n_locations} locations in {len(classes)} classes, {items} items")
-    for path, m in zip(args.others, matches, strict=True):
-        print(f"{path}: {int(m.matched.sum())} of {len(m)} reference poses matched")
+    bar = ProgressBar("dense match")
+    result = curation.locations(
+        reference, targets, d_loc_m=_number("--d-loc", args.d_loc), theta_loc_deg=_number("--theta-loc", args.theta_loc),
+        g_plus=_integer("--g-plus", args.g_plus), g_minus=_integer("--g-minus", args.g_minus), params=params,
+        camera=args.camera, base=_base(args), progress=bar)
+    bar.done(f"{len(reference.trajectory)} reference poses x {len(targets)} traversals")
+    write_export(args.out, result.record)
+    classes = result.classes
+    print(f"{args.ref}: {classes.n_locations} locations in {len(classes)} classes, {int(classes.sizes().sum())} items")
+    for path, m in zip(args.others, result.matches, strict=True):
+        print(f"{path}: {int(m.matched.sum())} of {len(m.queries)} reference poses matched")
     print(f"wrote location classes to {args.out}", file=sys.stderr)
     return 0
 
@@ -151,15 +144,13 @@ def _open_traversal(args: argparse.Namespace, store: Any, path: Path) -> Any:
     return Traversal.of(open_file(args, store, path))
 
 
-def _sample(trav: Any, args: argparse.Namespace) -> tuple[np.ndarray, dict[str, Any]]:
+def _sample(trav: Any, args: argparse.Namespace) -> Any:
     """Adaptive sampling with --every-m/--every-deg, each defaulting to the parser's default_sampling."""
-    from odoviz_server.sampling import adaptive_sample
+    from odoviz_server import curation
 
-    defaults = trav.parser.default_sampling
-    every_m = defaults.every_m if args.every_m is None else _number("--every-m", args.every_m)
-    every_deg = defaults.every_deg if args.every_deg is None else _number("--every-deg", args.every_deg)
-    kept = adaptive_sample(trav.trajectory, every_m, every_deg, trav.parser.ground_axes)
-    return kept, {"every_m": every_m, "every_deg": every_deg}
+    every_m = None if args.every_m is None else _number("--every-m", args.every_m)
+    every_deg = None if args.every_deg is None else _number("--every-deg", args.every_deg)
+    return curation.sample(trav, every_m, every_deg)
 
 
 def _match_params(args: argparse.Namespace) -> Any:
@@ -168,16 +159,6 @@ def _match_params(args: argparse.Namespace) -> Any:
     given = {key: _number(f"--{opt.replace('_', '-')}", getattr(args, opt))
              for opt, key in MATCH_OPTIONS.items() if getattr(args, opt) is not None}
     return MatchParams.from_dict(given)
-
-
-def _match(reference: Any, queries: np.ndarray, targets: list[Any], params: Any) -> list[Any]:
-    from odoviz_server.matching import match_traversals
-
-    bar = ProgressBar("match")
-    matches = match_traversals(reference.trajectory, queries, [t.trajectory for t in targets], params,
-                               reference.parser.ground_axes, bar)
-    bar.done(f"{len(queries)} queries x {len(targets)} traversals")
-    return matches
 
 
 def _base(args: argparse.Namespace) -> Path | None:

@@ -20,7 +20,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import orjson
@@ -29,6 +29,7 @@ from odoviz_server import __version__
 from odoviz_server.atomic import write_atomic
 from odoviz_server.errors import ConfError, NotFoundError, ParseError
 from odoviz_server.locations import ImagePathFn, Item, LocationClass, LocationClasses
+from odoviz_server.matching import Matches
 from odoviz_server.parser import Parser
 from odoviz_server.trajectory import Trajectory
 
@@ -58,16 +59,6 @@ class Traversal:
         """From a ``store.LoadedTrajectory`` (or anything with the same four attributes)."""
         return cls(loaded.trajectory, loaded.parser, loaded.conf, Path(loaded.path))
 
-
-class MatchesLike(Protocol):
-    """What :func:`correspondences_record` reads of ``odoviz_server.matching.Matches``."""
-
-    queries: np.ndarray
-    matches: np.ndarray
-    delta_m: np.ndarray
-    delta_deg: np.ndarray
-    beta_star: np.ndarray
-    loss: np.ndarray
 
 
 # -- paths and provenance ------------------------------------------------------------------------
@@ -174,7 +165,7 @@ def _pose(traj: Trajectory, i: int) -> dict[str, Any]:
 
 
 # -- correspondences (METHODS §3) -----------------------------------------------------------------
-def correspondences_record(reference: Traversal, targets: Sequence[Traversal], matches: Sequence[MatchesLike],
+def correspondences_record(reference: Traversal, targets: Sequence[Traversal], matches: Sequence[Matches],
                            parameters: Mapping[str, Any], base: Path | None = None,
                            camera: str | None = None) -> dict[str, Any]:
     """Matches of the reference's queries in each target traversal.
@@ -208,7 +199,7 @@ def correspondences_record(reference: Traversal, targets: Sequence[Traversal], m
                                              "classes_and_imagePaths": classes, "queries": entries})
 
 
-def _query_entry(ref: Trajectory, targets: Sequence[Traversal], matches: Sequence[MatchesLike], k: int, q: int,
+def _query_entry(ref: Trajectory, targets: Sequence[Traversal], matches: Sequence[Matches], k: int, q: int,
                  path_of: ImagePathFn) -> dict[str, Any]:
     """Query ``k`` (position ``q`` in the reference) with its matches in every target."""
     found = []

@@ -21,23 +21,16 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
 from odoviz_server.errors import ConfError
+from odoviz_server.matching import Matches
 from odoviz_server.sampling import Steps, steps_of
 from odoviz_server.trajectory import Trajectory
 
 #: (traversal index, pose position) -> image path (str) or None; traversal 0 is the reference.
 ImagePathFn = Callable[[int, int], str | None]
-
-
-class MatchesLike(Protocol):
-    """What :func:`build_location_classes` reads of ``odoviz_server.matching.Matches``."""
-
-    queries: np.ndarray
-    matches: np.ndarray
 
 
 # -- locations (METHODS §4) -------------------------------------------------------------------------
@@ -150,7 +143,7 @@ class LocationClasses:
         return np.array([len(c) for c in self.classes], np.int64)
 
 
-def build_location_classes(location_ids: np.ndarray, matches_per_target: Sequence[MatchesLike],
+def build_location_classes(location_ids: np.ndarray, matches_per_target: Sequence[Matches],
                            image_path: ImagePathFn | None = None, g_plus: int = 10) -> LocationClasses:
     """Group locations into classes of ``g_plus`` and fill them with reference poses and their matches.
 
@@ -181,7 +174,7 @@ def build_location_classes(location_ids: np.ndarray, matches_per_target: Sequenc
     return LocationClasses(tuple(classes), g_plus, n_locations, 1 + len(matches_per_target))
 
 
-def _item_columns(ids: np.ndarray, matches_per_target: Sequence[MatchesLike]
+def _item_columns(ids: np.ndarray, matches_per_target: Sequence[Matches]
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(traversal, pose, location) int64 columns of every item, unsorted."""
     ref = np.flatnonzero(ids >= 0)

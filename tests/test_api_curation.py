@@ -113,3 +113,43 @@ def test_sampling_steps_are_memoised(client: TestClient) -> None:
     for every_m in np.linspace(1, 30, 5):
         assert client.get(f"/api/trajectories/{kitti['id']}/sample", params={"every_m": every_m}).status_code == 200
     assert len(memo) == size
+
+
+def test_location_classes_of_two_real_runs(client: TestClient) -> None:
+    from odoviz_server.locations import discretise
+
+    day, night = load(client, DAY), load(client, NIGHT)
+    answer = client.post("/api/curation/locations", json={"reference": day["id"], "targets": [night["id"]]})
+    assert answer.status_code == 200, answer.text
+    body = answer.json()
+    store = client.app.state.store  # type: ignore[attr-defined]
+    ids = discretise(store.get(day["id"]).trajectory, 1.0, 15.0)
+    assert body["location_ids"] == ids.tolist() and body["n_locations"] == int(ids.max()) + 1
+    assert body["n_classes"] == -(-body["n_locations"] // 10)  # g+ = 10 consecutive locations per class
+    assert sum(body["class_sizes"]) == body["items"] and body["matched"][0] > 0
+
+
+@pytest.mark.parametrize("kind", ["sampled_poses", "correspondences", "location_classes"])
+def test_exports_download_with_provenance_and_load_back(client: TestClient, kind: str, tmp_path: Path,
+                                                        shared_data: Path) -> None:
+    from odoviz_server.exports import read_export
+
+    day, night = load(client, DAY), load(client, NIGHT)
+    answer = client.post("/api/curation/export", json={"kind": kind, "reference": day["id"], "targets": [night["id"]]})
+    assert answer.status_code == 200, answer.text
+    assert answer.headers["content-disposition"].startswith("attachment;")
+    assert str(shared_data) not in answer.text  # paths relative to the data root, never the server's
+    saved = tmp_path / "export.json"
+    saved.write_bytes(answer.content)
+    record = read_export(saved)
+    assert record == answer.json() and record["kind"] == kind
+    sources = [t["source"] for t in record["provenance"]["traversals"]]
+    assert sources[0] == DAY and (kind == "sampled_poses" or sources[1] == NIGHT)
+    if kind == "correspondences":
+        assert record["classes_and_imagePaths"] and record["matched_per_target"][0] > 0
+
+
+def test_export_of_an_unknown_kind_is_422(client: TestClient) -> None:
+    day = load(client, DAY)
+    answer = client.post("/api/curation/export", json={"kind": "bogus", "reference": day["id"]})
+    assert answer.status_code == 422

@@ -2,6 +2,8 @@
 
 Sampling answers in milliseconds so that the viewer can follow a slider being dragged: a
 trajectory's prefix sums are computed once (memoised) and each request is one ``sample_steps``.
+Matching and location classes run in the thread pool; the pipelines are those of the CLI
+(``odoviz_server/curation.py``). Export records name files relative to the data root.
 """
 
 from __future__ import annotations
@@ -14,15 +16,19 @@ from fastapi import APIRouter, Query, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
 
-from odoviz_server.api.deps import MemoDep, StoreDep
+from odoviz_server import curation
+from odoviz_server.api.deps import MemoDep, SettingsDep, StoreDep
 from odoviz_server.columns import to_json
 from odoviz_server.errors import ConfError
-from odoviz_server.matching import Matches, MatchParams, match_traversals
+from odoviz_server.exports import Traversal, dumps, sampled_poses_record
+from odoviz_server.matching import Matches, MatchParams
 from odoviz_server.memo import Memo
 from odoviz_server.sampling import Steps, sample_steps, steps_of
-from odoviz_server.store import LoadedTrajectory
+from odoviz_server.settings import Settings
+from odoviz_server.store import LoadedTrajectory, TrajectoryStore
 
 router = APIRouter(prefix="/api", tags=["curation"])
+JSON: dict[int | str, dict[str, Any]] = {200: {"content": {"application/json": {}}}}
 
 
 class Sampling(BaseModel):
@@ -34,17 +40,28 @@ class Sampling(BaseModel):
     every_deg: float | None = Field(default=None, description="τ_θ in degrees (>= 0, 'inf' = uniform)")
 
 
-class MatchRequest(BaseModel):
-    """Body of ``POST /api/curation/match``."""
+class CurationRequest(BaseModel):
+    """Body of the match, locations and export requests (each reads the fields it needs)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    reference: str = Field(description="id of the traversal the queries come from")
-    targets: list[str] = Field(min_length=1, description="ids of the traversals to match against")
+    reference: str = Field(description="id of the reference traversal (the queries come from it)")
+    targets: list[str] = Field(default_factory=list, description="ids of the traversals matched to it")
     queries: Literal["sampled", "all"] | list[int] = Field(
         default="sampled", description="'sampled' (adaptive sampling of the reference), 'all', or pose positions")
     sampling: Sampling = Field(default_factory=Sampling)
     params: dict[str, float] | None = Field(default=None, description="MatchParams overrides, e.g. {'tau_loss': 8}")
+    camera: str | None = Field(default=None, description="camera of the exported images (default: each one's first)")
+    d_loc_m: float = Field(default=1.0, description="locations: new location after more than d_loc metres")
+    theta_loc_deg: float = Field(default=15.0, description="... or more than θ_loc degrees of heading change")
+    g_plus: int = Field(default=10, description="consecutive locations per class")
+    g_minus: int = Field(default=5, description="classes within g_minus of each other are not negatives")
+
+
+class ExportRequest(CurationRequest):
+    """Body of ``POST /api/curation/export``."""
+
+    kind: Literal["sampled_poses", "correspondences", "location_classes"]
 
 
 def cached_steps(memo: Memo, loaded: LoadedTrajectory) -> Steps:
@@ -52,59 +69,97 @@ def cached_steps(memo: Memo, loaded: LoadedTrajectory) -> Steps:
     return memo.get((loaded.id, "steps"), lambda: steps_of(loaded.trajectory, loaded.parser.ground_axes))
 
 
-def resolve_sampling(loaded: LoadedTrajectory, every_m: float | None, every_deg: float | None) -> tuple[float, float]:
-    """Thresholds with the parser's defaults filled in."""
+def sampled(memo: Memo, loaded: LoadedTrajectory, sampling: Sampling) -> curation.Sampled:
+    """Algorithm 1 on the memoised steps, with the parser's defaults for omitted thresholds."""
     defaults = loaded.parser.default_sampling
-    return (defaults.every_m if every_m is None else every_m,
-            defaults.every_deg if every_deg is None else every_deg)
+    every_m = defaults.every_m if sampling.every_m is None else sampling.every_m
+    every_deg = defaults.every_deg if sampling.every_deg is None else sampling.every_deg
+    return curation.Sampled(sample_steps(cached_steps(memo, loaded), every_m, every_deg), every_m, every_deg)
 
 
-def sampled_indices(memo: Memo, loaded: LoadedTrajectory, sampling: Sampling) -> tuple[np.ndarray, float, float]:
-    every_m, every_deg = resolve_sampling(loaded, sampling.every_m, sampling.every_deg)
-    return sample_steps(cached_steps(memo, loaded), every_m, every_deg), every_m, every_deg
-
-
-@router.get("/trajectories/{traj_id}/sample", response_class=Response,
-            responses={200: {"content": {"application/json": {}}}})
+@router.get("/trajectories/{traj_id}/sample", response_class=Response, responses=JSON)
 def sample(traj_id: str, store: StoreDep, memo: MemoDep,
            every_m: float | None = Query(default=None, description="τ_d in metres; default: the parser's"),
            every_deg: float | None = Query(default=None, description="τ_θ in degrees, 'inf' = uniform; default: the parser's"),
            ) -> Response:
     """Adaptive sampling (Algorithm 1): ``{"count", "indices", "every_m", "every_deg"}``; indices are
     0-based pose positions. ∞ is written as null in the answer."""
-    loaded = store.get(traj_id)
-    kept, tau_d, tau_theta = sampled_indices(memo, loaded, Sampling(every_m=every_m, every_deg=every_deg))
-    return Response(to_json({"id": traj_id, "count": len(kept), "indices": kept, "every_m": _finite(tau_d),
-                             "every_deg": _finite(tau_theta)}), media_type="application/json")
+    kept = sampled(memo, store.get(traj_id), Sampling(every_m=every_m, every_deg=every_deg))
+    return _json({"id": traj_id, "count": len(kept.indices), "indices": kept.indices,
+                  "every_m": _finite(kept.every_m), "every_deg": _finite(kept.every_deg)})
 
 
-@router.post("/curation/match", response_class=Response, responses={200: {"content": {"application/json": {}}}})
-async def match(body: MatchRequest, store: StoreDep, memo: MemoDep) -> Response:
+@router.post("/curation/match", response_class=Response, responses=JSON)
+async def match(body: CurationRequest, store: StoreDep, memo: MemoDep) -> Response:
     """Pose correspondences (Eq. 3.1) of the reference's queries in each target traversal."""
+    reference, targets = _traversals(store, body, need_targets=True)
     params = MatchParams.from_dict(body.params)
-    reference = store.get(body.reference)
-    targets = [store.get(t) for t in body.targets]
-    queries = query_positions(memo, reference, body.queries, body.sampling)
-    found = await run_in_threadpool(match_traversals, reference.trajectory, queries,
-                                    [t.trajectory for t in targets], params, reference.parser.ground_axes)
-    return Response(to_json({
-        "reference": reference.id, "queries": queries, "params": params.to_dict(),
-        "targets": [matches_json(t.id, m) for t, m in zip(targets, found, strict=True)],
-    }), media_type="application/json")
+    queries, _ = query_positions(memo, store.get(body.reference), body)
+    found = await run_in_threadpool(curation.match, reference, queries, targets, params)
+    return _json({"reference": body.reference, "queries": queries, "params": params.to_dict(),
+                  "targets": [matches_json(t, m) for t, m in zip(body.targets, found, strict=True)]})
 
 
-def query_positions(memo: Memo, reference: LoadedTrajectory, queries: str | list[int],
-                    sampling: Sampling) -> np.ndarray:
-    """(Q,) int64 query pose positions in the reference, as the request asked."""
+@router.post("/curation/locations", response_class=Response, responses=JSON)
+async def locations(body: CurationRequest, store: StoreDep, memo: MemoDep, settings: SettingsDep) -> Response:
+    """Location classes (METHODS.md §4) of the reference, matched densely in the targets: counts,
+    class sizes and per-target matches (the full record is ``POST /api/curation/export``)."""
+    result = await run_in_threadpool(location_classes, memo, store, settings, body)
+    classes = result.classes
+    return _json({"reference": body.reference, "n_locations": classes.n_locations, "n_classes": len(classes),
+                  "items": int(classes.sizes().sum()), "class_sizes": classes.sizes(),
+                  "location_ids": result.location_ids,
+                  "matched": [int(m.matched.sum()) for m in result.matches]})
+
+
+@router.post("/curation/export", response_class=Response, responses=JSON)
+async def export(body: ExportRequest, store: StoreDep, memo: MemoDep, settings: SettingsDep) -> Response:
+    """An export record (docs/exports.md) as a JSON download, with its provenance."""
+    record = await run_in_threadpool(build_export, memo, store, settings, body)
+    name = f"{body.kind}_{body.reference}.json"
+    return Response(dumps(record), media_type="application/json",
+                    headers={"Content-Disposition": f'attachment; filename="{name}"'})
+
+
+def build_export(memo: Memo, store: TrajectoryStore, settings: Settings, body: ExportRequest) -> dict[str, Any]:
+    """The record of ``body.kind``; paths relative to the data root."""
+    if body.kind == "location_classes":
+        return location_classes(memo, store, settings, body).record
+    reference, targets = _traversals(store, body, need_targets=body.kind == "correspondences")
+    queries, sampling = query_positions(memo, store.get(body.reference), body)
+    if body.kind == "sampled_poses":
+        return sampled_poses_record(reference, queries, sampling, settings.data_root)
+    params = MatchParams.from_dict(body.params)
+    found = curation.match(reference, queries, targets, params)
+    return curation.correspondences_export(reference, targets, found, sampling, params, body.camera,
+                                           settings.data_root)
+
+
+def location_classes(memo: Memo, store: TrajectoryStore, settings: Settings,
+                     body: CurationRequest) -> curation.Locations:
+    """Memoised :func:`curation.locations`: dense matching runs once per reference, targets and settings."""
+    reference, targets = _traversals(store, body, need_targets=True)
+    params = MatchParams.from_dict(body.params)
+    key = ("locations", body.reference, tuple(body.targets), body.d_loc_m, body.theta_loc_deg, body.g_plus,
+           body.g_minus, tuple(sorted(params.to_dict().items())), body.camera)
+    return memo.get(key, lambda: curation.locations(
+        reference, targets, d_loc_m=body.d_loc_m, theta_loc_deg=body.theta_loc_deg, g_plus=body.g_plus,
+        g_minus=body.g_minus, params=params, camera=body.camera, base=settings.data_root))
+
+
+def query_positions(memo: Memo, reference: LoadedTrajectory,
+                    body: CurationRequest) -> tuple[np.ndarray, dict[str, Any]]:
+    """(Q,) int64 query pose positions in the reference as the request asked, and how they were chosen."""
     n = len(reference.trajectory)
-    if queries == "sampled":
-        return sampled_indices(memo, reference, sampling)[0]
-    if queries == "all":
-        return np.flatnonzero(reference.trajectory.valid)
-    positions = np.asarray(queries, np.int64)
+    if body.queries == "sampled":
+        kept = sampled(memo, reference, body.sampling)
+        return kept.indices, kept.settings
+    if body.queries == "all":
+        return np.flatnonzero(reference.trajectory.valid), {"all": True}
+    positions = np.asarray(body.queries, np.int64)
     if len(positions) and (positions.min() < 0 or positions.max() >= n):
         raise ConfError(f"queries: pose positions must lie in 0..{n - 1}")
-    return positions
+    return positions, {"given": True}
 
 
 def matches_json(target_id: str, m: Matches) -> dict[str, Any]:
@@ -113,6 +168,16 @@ def matches_json(target_id: str, m: Matches) -> dict[str, Any]:
             "delta_deg": m.delta_deg, "beta_star": m.beta_star, "loss": m.loss}
 
 
+def _traversals(store: TrajectoryStore, body: CurationRequest,
+                need_targets: bool) -> tuple[Traversal, list[Traversal]]:
+    if need_targets and not body.targets:
+        raise ConfError("targets: give at least one traversal to match against")
+    return Traversal.of(store.get(body.reference)), [Traversal.of(store.get(t)) for t in body.targets]
+
+
 def _finite(value: float) -> float | None:
     return None if math.isinf(value) else value
 
+
+def _json(payload: dict[str, Any]) -> Response:
+    return Response(to_json(payload), media_type="application/json")
