@@ -6,7 +6,7 @@ the real 2014-12-10-18-10-50 INS (parsed with ``robotcar_ins``) interpolated at 
 off to the side with a slow lateral wander of about 1 m and 2° of heading noise, again with 35,514 poses.
 
 Growth: synthetic routes (a smooth random drive at city speeds with stops, and its noisy second
-traversal) of 10k to 1M poses; per size the sampling and matching figures.
+traversal) of 10k to 1M poses (2.7 to 272 km); per size the sampling and matching figures.
 
 Run: ``python benchmarks/bench_curation.py [--runs 7] [--sizes 10000 100000 1000000] [--data DIR]``.
 Prints medians (with min and max) of ``--runs`` timed calls after one warm-up call.
@@ -19,6 +19,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -49,8 +50,8 @@ def trajectory(t_s: np.ndarray, lla: np.ndarray, headings_deg: np.ndarray, name:
 
 def resample(t: Trajectory, at_s: np.ndarray, name: str) -> Trajectory:
     """``t``'s GPS and heading linearly interpolated at the times ``at_s`` (heading unwrapped)."""
+    assert t.gps_lla is not None and t.headings_deg is not None
     lla = np.column_stack([np.interp(at_s, t.timestamps_s, t.gps_lla[:, j]) for j in range(3)])
-    assert t.headings_deg is not None
     heading = np.interp(at_s, t.timestamps_s, np.degrees(np.unwrap(np.radians(t.headings_deg))))
     return trajectory(at_s, lla, heading, name)
 
@@ -84,13 +85,15 @@ def full_size_run(data: Path) -> tuple[Trajectory, Trajectory]:
 
 
 def synthetic_route(n: int, seed: int = 0) -> Trajectory:
-    """``n`` poses at 16 Hz of a smooth random drive near Oxford: 0–14 m/s with stops, gentle curves
-    and a 90° corner every ~300 m on average (about 0.28 m a pose, as the real run)."""
+    """``n`` poses at 16 Hz of a smooth random drive near Oxford: speed cycling 0–10 m/s every 90 s
+    (stopped about a fifth of the time), gentle curves and a 90° corner every ~300 m on average;
+    about 0.27 m a pose, close to the real run's 0.25 m."""
     rng = np.random.default_rng(seed)
     dt = 1.0 / RATE_HZ
-    speed = np.clip(6.5 + 6 * np.sin(np.cumsum(rng.normal(0, 0.01, n))) + rng.normal(0, 0.2, n), 0, 14)
+    cycle = np.sin(2 * np.pi * np.arange(n) * dt / 90.0 + rng.uniform(0, 2 * np.pi))
+    speed = np.clip(4.0 + 6.0 * cycle + rng.normal(0, 0.2, n), 0.0, 10.0)
     step = speed * dt
-    turn = rng.normal(0, 0.3, n) + np.where(rng.random(n) < step / 300, rng.choice([-90.0, 90.0], n), 0.0)
+    turn = rng.normal(0, 0.3, n) * (step > 0) + np.where(rng.random(n) < step / 300, rng.choice([-90.0, 90.0], n), 0.0)
     heading = 90.0 + np.cumsum(np.convolve(turn, np.ones(16) / 16, "same"))
     h = np.radians(heading)
     enu = np.column_stack([np.cumsum(step * np.sin(h)), np.cumsum(step * np.cos(h)), np.zeros(n)])
@@ -140,10 +143,10 @@ def bench_growth(sizes: list[int], runs: int) -> None:
         every = np.arange(n)
         cells = [f"{n:,}", f"{steps.cum_m[-1] / 1e3:.0f}", f"{len(queries):,}"]
         timed: list[tuple[str, Callable[[], object]]] = [
-            ("sampling", lambda a=a: adaptive_sample(a, EVERY_M, EVERY_DEG)),
-            ("sample_steps", lambda s=steps: sample_steps(s, EVERY_M, EVERY_DEG)),
-            ("sampled vs all", lambda a=a, b=b, q=queries: match_poses(a, q, b)),
-            ("all vs all", lambda a=a, b=b, q=every: match_poses(a, q, b)),
+            ("sampling", partial(adaptive_sample, a, EVERY_M, EVERY_DEG)),
+            ("sample_steps", partial(sample_steps, steps, EVERY_M, EVERY_DEG)),
+            ("sampled vs all", partial(match_poses, a, queries, b)),
+            ("all vs all", partial(match_poses, a, every, b)),
         ]
         for label, fn in timed:
             cells.append(report(f"  {n:,} poses, {label}", time_it(fn, k)))

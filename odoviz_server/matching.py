@@ -24,12 +24,13 @@ poses) find the pose ``y`` of a *target* trajectory with the least loss (Eq. 3.1
 * Invalid query poses get no match, and ``beta_star`` NaN.
 
 Spatial index (never an all-pairs matrix): both sides are projected to a plane (the ground plane,
-or for GPS an equirectangular projection whose worst-case distortion over the data widens the
-search window so that no candidate is missed) and the target poses are sorted by
-``row · W + x`` with rows of half the search radius. Each query looks up a few row windows with
-``searchsorted``; the windows' pairs are expanded with numpy in chunks of at most ``PAIR_BUDGET``
-pairs, and their exact Δd (for GPS the haversine, computed from unit vectors) decides. Since
-``loss ≥ α·Δd``, the search radius is ``min(radius_m, τ_loss/α)``.
+or for GPS an equirectangular projection whose worst-case distortion over the data is bounded
+exactly, so that no candidate is missed) and the target poses are sorted by ``row · W + x`` with rows
+a quarter of the search radius high. Each query looks up one key window per row within reach (as
+wide as the ellipse that holds every pose within the radius) with ``searchsorted``; the windows'
+pairs are expanded with numpy in chunks of at most ``PAIR_BUDGET`` pairs, and their exact Δd (for
+GPS the haversine, computed from unit vectors) decides. Since ``loss ≥ α·Δd``, the search radius
+is ``min(radius_m, τ_loss/α)``. See docs/matching.md.
 """
 
 from __future__ import annotations
@@ -92,6 +93,8 @@ class MatchParams:
         Raises:
             ConfError: an unknown key, or a value of the wrong type, NaN, negative or out of range.
         """
+        if values is not None and not isinstance(values, Mapping):
+            raise ConfError(f"matching: parameters must be a mapping, got {type(values).__name__}")
         values = dict(values or {})
         known = [f.name for f in fields(cls)]
         unknown = sorted(set(values) - set(known))

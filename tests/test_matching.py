@@ -42,12 +42,12 @@ def make(xy: list | np.ndarray, headings: list | np.ndarray | None = None, valid
     meta = TrajectoryMeta(dataset="test", parser="test", parser_version="1", source_files=(f"/data/{name}",))
     return Trajectory(timestamps_s=np.arange(n, dtype=float), positions_xyz_m=np.column_stack([xy, np.zeros(n)]),
                       meta=meta, headings_deg=None if headings is None else np.asarray(headings, float),
-                      gps_lla=gps, valid=None if valid is None else np.asarray(valid, bool))
+                      gps_lla=gps, valid=None if valid is None else np.asarray(valid, bool))  # type: ignore[arg-type]
 
 
 # -- the brute-force reference ----------------------------------------------------------------
 def _distance(a: Trajectory, i: int, b: Trajectory, j: int) -> float:
-    if a.gps_lla is not None:
+    if a.gps_lla is not None and b.gps_lla is not None:
         return float(haversine_m(a.gps_lla[i, 0], a.gps_lla[i, 1], b.gps_lla[j, 0], b.gps_lla[j, 1]))
     return math.hypot(*(a.positions_xyz_m[i, :2] - b.positions_xyz_m[j, :2]))
 
@@ -89,7 +89,7 @@ def brute_force(reference: Trajectory, queries: np.ndarray, target: Trajectory, 
                 best = (loss, j, d, dth)
         if best is not None:
             picks[qn] = best
-    winners = {}
+    winners: dict[int, int] = {}
     for qn, (loss, j, _, _) in picks.items():
         if j not in winners or loss < picks[winners[j]][0]:
             winners[j] = qn
@@ -407,9 +407,14 @@ def test_bad_params(values, message):
         MatchParams.from_dict(values)
 
 
+def test_params_must_be_a_mapping():
+    with pytest.raises(ConfError, match="mapping"):
+        MatchParams.from_dict([("alpha", 1.0)])
+
+
 def test_params_must_be_match_params():
     with pytest.raises(ConfError, match="MatchParams"):
-        match_poses(make([[0, 0]]), np.array([0]), make([[0, 0]]), params={"alpha": 1.0})  # type: ignore[arg-type]
+        match_poses(make([[0, 0]]), np.array([0]), make([[0, 0]]), params={"alpha": 1.0})
 
 
 # -- real data: two RobotCar traversals of one route -------------------------------------------
@@ -421,7 +426,7 @@ def robotcar_runs(shared_data: Path) -> tuple[Trajectory, Trajectory]:
     registry: Registry = build_registry(use_entry_points=False)
     parser = registry.parser("robotcar_ins")()
     a = parser.load(shared_data / RUN_1210, parser.resolve_conf({}))
-    b = parser.load(shared_data / RUN_1202, parser.resolve_conf({"origin_lla": list(a.meta.origin_lla)}))
+    b = parser.load(shared_data / RUN_1202, parser.resolve_conf({"origin_lla": a.meta.origin_lla}))
     return a, b
 
 
