@@ -64,6 +64,15 @@ def data_lines(data: bytes | str, comments: str | None = None) -> Iterator[tuple
             yield number, line
 
 
+def is_number(text: str) -> bool:
+    """Whether ``text`` reads as a float (``nan`` and ``inf`` included), for sniffers and validators."""
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def split_fields(line: str, delimiter: str | None) -> list[str]:
     """Fields of one line; ``delimiter=None`` splits on any run of whitespace."""
     return line.split() if delimiter is None else [f.strip() for f in line.split(delimiter)]

@@ -23,7 +23,7 @@ import numpy as np
 from odoviz_server.errors import ConfError, ParseError
 from odoviz_server.parser import Parser, Progress, SamplingDefaults, no_progress
 from odoviz_server.registry import Registry
-from odoviz_server.textio import data_lines, line_of_row, load_table, read_bytes
+from odoviz_server.textio import data_lines, is_number, line_of_row, load_table, read_bytes
 from odoviz_server.trajectory import Trajectory, TrajectoryMeta
 
 COLUMNS = ("image", "x", "y")
@@ -51,7 +51,7 @@ class NewCollegeParser(Parser):
         if len(lines) > 1 and not head.endswith(("\n", "\r")):
             lines = lines[:-1]  # the head may end mid-line
         rows = [ln.split() for ln in lines if ln.strip()][:20]
-        if not rows or not all(len(r) == 3 and _is_name(r[0]) and _is_float(r[1]) and _is_float(r[2])
+        if not rows or not all(len(r) == 3 and _is_name(r[0]) and is_number(r[1]) and is_number(r[2])
                                for r in rows):
             return 0.0
         return 0.8 if all(r[0].lower().endswith(IMAGE_SUFFIXES) for r in rows) else 0.5
@@ -98,17 +98,9 @@ def _no_fix_rows(path: Path, data: bytes, xy: np.ndarray) -> np.ndarray:
     return nan[:, 0]
 
 
-def _is_float(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
-
-
 def _is_name(text: str) -> bool:
     """An image name: not itself a number (tells this format from 3-column numeric tables)."""
-    return not _is_float(text)
+    return not is_number(text)
 
 
 def register(registry: Registry) -> None:

@@ -34,7 +34,7 @@ import numpy as np
 from odoviz_server.errors import ConfError, ParseError
 from odoviz_server.parser import Offsets, Parser, Progress, SamplingDefaults, no_progress
 from odoviz_server.registry import Registry
-from odoviz_server.textio import data_lines, read_text
+from odoviz_server.textio import data_lines, is_number, read_text
 from odoviz_server.trajectory import PointCloud, Trajectory, TrajectoryMeta
 
 HEADER = "NVM_V3"
@@ -200,7 +200,7 @@ def _floats(path: Path, number: int, fields: list[str], what: str) -> list[float
     try:
         values = [float(f) for f in fields]
     except ValueError:
-        bad = next(f for f in fields if not _is_float(f))
+        bad = next(f for f in fields if not is_number(f))
         raise ParseError(path, f"not a number: {bad[:40]!r}", line=number, field=what) from None
     if not np.all(np.isfinite(values)):
         raise ParseError(path, "not a finite number (NaN or inf)", line=number, field=what)
@@ -220,14 +220,6 @@ def _int_or_none(text: str) -> int | None:
     """``text`` as a plain ASCII integer (no underscores, no other scripts' digits), else None."""
     digits = text[1:] if text[:1] in "+-" else text
     return int(text) if digits.isascii() and digits.isdigit() else None
-
-
-def _is_float(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 class _Lines:

@@ -35,6 +35,7 @@ from odoviz_server.registry import Registry
 from odoviz_server.rotations import euler_zyx_to_wxyz
 from odoviz_server.textio import (
     data_lines,
+    is_number,
     line_of_row,
     load_table,
     read_bytes,
@@ -177,7 +178,7 @@ def _layout(path: Path, data: bytes, min_fields: int, header: bool | None) -> tu
     line's field count, at least ``min_fields``."""
     lines = list(data_lines(data))
     skip = 1 if header else 0
-    if header is None and lines and not _is_float(lines[0][1].split()[0]):
+    if header is None and lines and not is_number(lines[0][1].split()[0]):
         skip = lines[0][0]
     body = [(n, ln) for n, ln in lines if n > skip]
     if not body:
@@ -222,7 +223,7 @@ def _head_rows(head: str, limit: int = 20) -> list[list[str]]:
     if len(lines) > 1 and not head.endswith(("\n", "\r")):
         lines = lines[:-1]  # the head may end mid-line
     rows = [ln.split() for ln in lines if ln.strip()]
-    if rows and not _is_float(rows[0][0]):
+    if rows and not is_number(rows[0][0]):
         rows = rows[1:]
     return rows[:limit]
 
@@ -239,14 +240,6 @@ def _looks_like_record(fields: list[str]) -> bool:
         return False
     # UNIX seconds (the runs are from 2009-2010) are far above KITTI's rotation entries (|r| <= 1).
     return s.is_integer() and s > 1e8 and us.is_integer() and 0 <= us < 1e6 and abs(lat) <= 90 and abs(lon) <= 180
-
-
-def _is_float(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 def register(registry: Registry) -> None:
