@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import PurePath
 from typing import Any
@@ -46,11 +46,10 @@ import numpy as np
 
 from odoviz_server.errors import ConfError
 from odoviz_server.geo import EARTH_RADIUS_M
+from odoviz_server.parser import Progress
 from odoviz_server.sampling import steps_of
 from odoviz_server.trajectory import Trajectory
 
-#: Progress callback: fraction done in [0, 1] and a short message (as ``parser.Progress``).
-Progress = Callable[[float, str], None]
 #: Most (query, candidate) pairs processed at once: ~100 bytes each, small enough to stay in cache.
 PAIR_BUDGET = 1 << 17
 #: Rows of the index per search radius (more rows: windows closer to the search circle, more lookups).
