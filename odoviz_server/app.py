@@ -10,13 +10,14 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from odoviz_server import __version__
-from odoviz_server.api import curation, files, parsers, plugins, trajectories
+from odoviz_server.api import curation, files, images, parsers, plugins, trajectories
 from odoviz_server.api.errors import install_error_handlers
 from odoviz_server.errors import NotFoundError
 from odoviz_server.memo import Memo
 from odoviz_server.registry import Registry, build_registry
 from odoviz_server.settings import Settings
 from odoviz_server.store import TrajectoryStore
+from odoviz_server.viewer import mount_viewer
 
 
 def create_app(settings: Settings, registry: Registry | None = None) -> FastAPI:
@@ -41,10 +42,11 @@ def create_app(settings: Settings, registry: Registry | None = None) -> FastAPI:
                                       memory_items=settings.memory_trajectories)
     app.state.memo = Memo()
     install_error_handlers(app)
-    for module in (files, parsers, plugins, trajectories, curation):
+    for module in (files, parsers, plugins, trajectories, curation, images):
         app.include_router(module.router)
     plugins.mount_plugin_routers(app, registry)
     mount_web_ui(app)
+    mount_viewer(app)
     return app
 
 

@@ -146,6 +146,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     app = create_app(settings)
     print(f"odoviz-server {__version__}: serving {settings.data_root}", file=sys.stderr)
     print(f"open http://{settings.host}:{settings.port}/  (API docs: /docs)", file=sys.stderr)
+    print(f"3D viewer: http://{settings.host}:{settings.port}/viewer/", file=sys.stderr)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning", ws_max_size=64 * 2**20)
     return 0
 

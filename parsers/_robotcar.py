@@ -39,8 +39,9 @@ CAMERA_DIRS: dict[str, str] = {
 }
 CAMERAS = tuple(CAMERA_DIRS)
 STEREO = ("stereo_centre", "stereo_left", "stereo_right")
-#: METHODS.md §5: the viewer swaps Y/Z and inverts Y for RobotCar.
-DEFAULT_OFFSETS = Offsets(invert_position=(False, True, False), swap_position=("y", "z"))
+#: The original tool swapped Y/Z and inverted Y (METHODS.md §5) to bring the file's axes into
+#: Three.js's y-up world; these parsers already give ENU and the viewer is z-up: nothing to do.
+DEFAULT_OFFSETS = Offsets()
 #: METHODS.md §2: the original tool's RobotCar defaults.
 DEFAULT_SAMPLING = SamplingDefaults(every_m=12.0, every_deg=15.0)
 POSES_AT = ("auto", "images", "records")
@@ -377,6 +378,8 @@ class RobotCarParser(Parser):
     cameras: ClassVar[tuple[str, ...]] = CAMERAS
     default_offsets = DEFAULT_OFFSETS
     default_sampling = DEFAULT_SAMPLING
+    #: Bayer mosaic of each camera's raw PNGs (SDK: stereo GBRG, mono RGGB), read by ``odoviz_server.images``.
+    bayer_patterns: ClassVar[dict[str, str]] = {cam: "GBRG" if cam in STEREO else "RGGB" for cam in CAMERAS}
     #: The exact first line of the file.
     header: ClassVar[tuple[str, ...]] = ()
 

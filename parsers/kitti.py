@@ -43,8 +43,9 @@ class KittiParser(Parser):
     cameras = CAMERAS
     #: frame_period_s: time between poses used only when no times file is found (KITTI records at 10 Hz).
     default_conf = {"frame_period_s": 0.1}
-    # The original tool turned KITTI's y-down camera frame upright by rotating −180° about Y (METHODS.md §5).
-    default_offsets = Offsets(rotation_deg=(0.0, -180.0, 0.0))
+    # The original tool rotated −180° about Y (METHODS.md §5) for Three.js's y-up world; in the
+    # z-up viewer, −90° about x takes the camera frame (y down, z forward) to ground x–y, up = −y.
+    default_offsets = Offsets(rotation_deg=(-90.0, 0.0, 0.0))
     default_sampling = SamplingDefaults(every_m=10.0)
     #: KITTI's ground plane is x–z (y points down): summary.py measures path length there.
     ground_axes = (0, 2)

@@ -65,10 +65,10 @@ class NvmParser(Parser):
     cameras = ("image",)
     #: model: which model to load (0-based), -1 for all; load_points: read the 3D points too.
     default_conf = {"model": 0, "load_points": True}
-    # The original tool's CMU Seasons view (METHODS.md §5): invert x, swap y/z positions and x/y
-    # rotations, then turn 90° about z, so the SUV drives on the viewer's ground plane.
-    default_offsets = Offsets(rotation_deg=(0.0, 0.0, 90.0), invert_position=(True, False, False),
-                              swap_position=("y", "z"), swap_rotation=("x", "y"))
+    # The original tool's CMU view (METHODS.md §5: swap and invert axes) targeted Three.js's y-up
+    # world. NVM frames are arbitrary; with no real CMU Seasons file here the model frame is taken
+    # as z-up (ground x–y) and shown as it is; the offsets panel turns other frames upright.
+    default_offsets = Offsets()
     # SfM cameras are already key frames (CMU Seasons: a car-mounted pair every metre or so) and
     # VisualSFM models may be unscaled, so keep nearly all of them; no heading, so no angle rule.
     default_sampling = SamplingDefaults(every_m=1.0)

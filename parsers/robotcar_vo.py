@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from odoviz_server.errors import ParseError
-from odoviz_server.parser import Progress, no_progress
+from odoviz_server.parser import Offsets, Progress, no_progress
 from odoviz_server.registry import Registry
 from odoviz_server.rotations import euler_zyx_to_matrix, matrix_to_wxyz, yaw_deg_from_wxyz
 from odoviz_server.textio import line_of_row
@@ -57,6 +57,9 @@ class RobotCarVoParser(RobotCarParser):
     file_patterns = ("vo.csv",)
     cameras = STEREO
     header = COLUMNS
+    # The first pose's frame is the vehicle's (x forward, y right, z down): half a turn about x
+    # puts it z-up for the viewer.
+    default_offsets = Offsets(rotation_deg=(180.0, 0.0, 0.0))
 
     def load(self, path: Path, conf: Mapping[str, Any], progress: Progress = no_progress) -> Trajectory:
         self.resolve_conf(conf)

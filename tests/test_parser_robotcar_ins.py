@@ -14,6 +14,7 @@ from odoviz_server.parsers.robotcar_ins import COLUMNS
 
 from odoviz_server.errors import ConfError, NotFoundError, ParseError
 from odoviz_server.geo import haversine_m, lla_to_enu
+from odoviz_server.parser import Offsets
 from odoviz_server.registry import Registry
 from odoviz_server.rotations import euler_zyx_to_wxyz
 
@@ -71,8 +72,7 @@ def test_declares_dataset_defaults(registry: Registry) -> None:
     assert {"oxford_robotcar", "robotcar"} <= set(cls.path_keywords)
     assert {"stereo_centre", "stereo_left", "stereo_right", "mono_left", "mono_right", "mono_rear"} == set(cls.cameras)
     assert (cls.default_sampling.every_m, cls.default_sampling.every_deg) == (12.0, 15.0)
-    assert cls.default_offsets.swap_position == ("y", "z")
-    assert cls.default_offsets.invert_position == (False, True, False)
+    assert cls.default_offsets == Offsets()  # ENU is already z-up (docs/decisions.md)
     assert cls.description and cls.info().default_conf["camera"] == "stereo_centre"
 
 

@@ -41,7 +41,7 @@ def test_declaration(registry: Registry) -> None:
     assert cls.sniff(Path("vo.csv"), HEADER + "\n") == 1.0
     assert cls.sniff(Path("vo.csv"), "timestamp,ins_status\n") == 0.0
     assert set(cls.cameras) == {"stereo_centre", "stereo_left", "stereo_right"}
-    assert cls.default_sampling.every_m == 12.0 and cls.default_offsets.swap_position == ("y", "z")
+    assert cls.default_sampling.every_m == 12.0 and cls.default_offsets.rotation_deg == (180.0, 0.0, 0.0)
 
 
 def test_square_loop_closes(vo, tmp_path: Path, registry: Registry) -> None:

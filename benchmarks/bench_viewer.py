@@ -1,0 +1,72 @@
+"""Time from the viewer's Load click to the trajectory's points on screen, in headless Chromium with
+SwiftShader (software WebGL: a lower bound on what a GPU browser does).
+
+    python benchmarks/bench_viewer.py DATA_ROOT RELATIVE_PATH [RELATIVE_PATH ...]
+
+Starts `odoviz serve` on DATA_ROOT, opens /viewer/ in a fresh tab per file, types the path, clicks
+Load and polls screenshots (every ~0.1 s, so figures are upper bounds) until red/orange pixels appear.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "browser"))
+from viewer_ui import field, red_orange, scene_pixels  # noqa: E402
+
+ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox", "--disable-background-networking",
+        "--disable-component-update", "--no-first-run", "--disable-sync"]
+
+
+def main(root: str, paths: list[str]) -> None:
+    from playwright.sync_api import sync_playwright
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "ODOVIZ_STATE_DIR": tempfile.mkdtemp()}
+    proc = subprocess.Popen([sys.executable, "-m", "odoviz_server.cli", "serve", "--data", root, "--port", str(port)],
+                            env=env, stderr=subprocess.DEVNULL)
+    try:
+        for _ in range(300):
+            try:
+                httpx.get(f"http://127.0.0.1:{port}/api/parsers", timeout=1)
+                break
+            except httpx.TransportError:
+                time.sleep(0.1)
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=ARGS)
+            for path in paths:
+                page = browser.new_context(viewport={"width": 1200, "height": 800}).new_page()
+                page.set_default_timeout(120_000)
+                page.goto(f"http://127.0.0.1:{port}/viewer/")
+                page.get_by_text("Loaded: none").wait_for()
+                field(page, "Path").fill(path)
+                field(page, "Path").press("Enter")
+                started = time.perf_counter()
+                page.get_by_role("button", name="Load").click()
+                page.get_by_text("Drew ").wait_for()
+                gui = time.perf_counter() - started
+                while red_orange(scene_pixels(page)).sum() < 50:
+                    if time.perf_counter() - started > 120:
+                        raise SystemExit(f"{path}: never drawn")
+                shown = time.perf_counter() - started
+                status = page.get_by_text("Drew ").inner_text()
+                print(f"{path}: panel says '{status}'; GUI answered after {gui:.2f} s, points on screen after {shown:.2f} s")
+                page.context.close()
+            browser.close()
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], sys.argv[2:])

@@ -1,0 +1,29 @@
+"""The browser viewer: viser's 3D scene and GUI on the app's own origin at ``/viewer/``.
+
+``mount_viewer(app)`` adds the routes (``proxy.py``) and a shutdown handler; viser itself starts on
+the first ``/viewer`` request (``hub.py``), so apps that never serve the viewer (most tests) never
+start it. See docs/viewer.md.
+"""
+
+from __future__ import annotations
+
+from fastapi import FastAPI
+
+from odoviz_server.viewer.hub import ViewerHub
+from odoviz_server.viewer.proxy import add_viewer_routes
+from odoviz_server.viewer.session import ViewerContext
+
+__all__ = ["ViewerHub", "mount_viewer"]
+
+
+def mount_viewer(app: FastAPI) -> ViewerHub:
+    """Serve the viewer from ``app`` (which must come from ``create_app``: it reads ``app.state``);
+    returns the hub, also kept as ``app.state.viewer``."""
+    state = app.state
+    context = ViewerContext(store=state.store, registry=state.registry, data_root=state.settings.data_root,
+                            memo=state.memo)
+    hub = ViewerHub(context)
+    state.viewer = hub
+    add_viewer_routes(app, hub)
+    app.router.add_event_handler("shutdown", hub.stop)
+    return hub

@@ -1,0 +1,77 @@
+"""Driving viser's GUI from Playwright by visible labels, and reading the scene from screenshots."""
+
+from __future__ import annotations
+
+import re
+import time
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+#: Where the scene shows and the GUI does not: left of the control panel, below viser's software-GL
+#: toast (top left), above the axes gizmo (bottom left). (x0, y0, x1, y1) pixels of a 1200x800 page.
+SCENE_BOX = (0, 160, 790, 740)
+RUN = "oxford_robotcar/2014-11-14-12-05-31"
+INS = f"{RUN}/gps/ins.csv"
+
+def field(page: Any, label: str) -> Any:
+    """The input next to a viser GUI label (text, number, or a slider's number box)."""
+    return page.locator(f"xpath=//label[normalize-space()='{label}']"
+                        "/ancestor::div[.//input[not(@type='hidden')]][1]//input[not(@type='hidden')]").first
+
+
+def choose(page: Any, label: str, option: str) -> None:
+    """Pick ``option`` in the dropdown labelled ``label``."""
+    page.get_by_label(label, exact=True).click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
+def set_number(page: Any, label: str, value: float) -> None:
+    """Type ``value`` into the number box of the slider labelled ``label``."""
+    box = field(page, label)
+    box.fill(f"{value:g}")
+    box.press("Enter")
+
+
+def load(page: Any, path: str) -> None:
+    """Load ``path`` (relative to the data root) through the Path box and wait until it is drawn."""
+    box = field(page, "Path")
+    box.fill(path)
+    box.press("Enter")
+    page.get_by_role("button", name="Load").click()
+    page.get_by_text(re.compile(r"^Drew \d+ poses")).wait_for()
+
+
+def sampled_count(page: Any) -> int:
+    text = page.get_by_text(re.compile(r"^Sampled: \d+ of")).inner_text()
+    match = re.match(r"Sampled: (\d+) of", text)
+    assert match, text
+    return int(match.group(1))
+
+
+def scene_pixels(page: Any) -> np.ndarray:
+    """(H, W, 3) RGB screenshot of :data:`SCENE_BOX`."""
+    png = page.screenshot()
+    bgr = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    x0, y0, x1, y1 = SCENE_BOX
+    return bgr[y0:y1, x0:x1, ::-1]
+
+
+def red_orange(rgb: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels of the first trajectory's red -> orange gradient (points or darker markers)."""
+    r, g, b = (rgb[..., i].astype(int) for i in range(3))
+    return (r > 120) & (b < 80) & (g < 0.8 * r) & (r - b > 100)
+
+
+def wait_for_pixels(page: Any, predicate: Any, timeout_s: float = 15.0) -> np.ndarray:
+    """Screenshots until ``predicate(rgb)`` holds (the renderer is asynchronous); returns that one."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        rgb = scene_pixels(page)
+        if predicate(rgb):
+            return rgb
+        if time.monotonic() > deadline:
+            pytest.fail("the scene never showed what was expected")
+        page.wait_for_timeout(250)
