@@ -25,7 +25,7 @@ from odoviz_server.exports import (
 from odoviz_server.locations import LocationClasses, build_location_classes, check_count, discretise
 from odoviz_server.matching import Matches, MatchParams, match_traversals
 from odoviz_server.parser import Progress, no_progress
-from odoviz_server.sampling import adaptive_sample
+from odoviz_server.sampling import Steps, sample_steps, steps_of
 
 
 @dataclass(frozen=True)
@@ -41,13 +41,20 @@ class Sampled:
         return {"every_m": self.every_m, "every_deg": self.every_deg}
 
 
-def sample(traversal: Traversal, every_m: float | None = None, every_deg: float | None = None) -> Sampled:
-    """Adaptive sampling (Algorithm 1) with the parser's defaults for omitted thresholds."""
+def sample(traversal: Traversal, every_m: float | None = None, every_deg: float | None = None,
+           steps: Steps | None = None) -> Sampled:
+    """Adaptive sampling (Algorithm 1) with the parser's defaults for omitted thresholds.
+
+    Args:
+        steps: the trajectory's prefix sums when already at hand (a server memoises them so that
+            a slider's requests each cost one ``sample_steps``).
+    """
     defaults = traversal.parser.default_sampling
     tau_d = defaults.every_m if every_m is None else every_m
     tau_theta = defaults.every_deg if every_deg is None else every_deg
-    kept = adaptive_sample(traversal.trajectory, tau_d, tau_theta, traversal.parser.ground_axes)
-    return Sampled(kept, tau_d, tau_theta)
+    if steps is None:
+        steps = steps_of(traversal.trajectory, traversal.parser.ground_axes)
+    return Sampled(sample_steps(steps, tau_d, tau_theta), tau_d, tau_theta)
 
 
 def sampled_export(traversal: Traversal, sampled: Sampled, base: Path | None) -> dict[str, Any]:

@@ -23,7 +23,7 @@ from odoviz_server.errors import ConfError
 from odoviz_server.exports import Traversal, dumps, sampled_poses_record
 from odoviz_server.matching import Matches, MatchParams
 from odoviz_server.memo import Memo
-from odoviz_server.sampling import Steps, sample_steps, steps_of
+from odoviz_server.sampling import Steps, steps_of
 from odoviz_server.settings import Settings
 from odoviz_server.store import LoadedTrajectory, TrajectoryStore
 
@@ -71,10 +71,7 @@ def cached_steps(memo: Memo, loaded: LoadedTrajectory) -> Steps:
 
 def sampled(memo: Memo, loaded: LoadedTrajectory, sampling: Sampling) -> curation.Sampled:
     """Algorithm 1 on the memoised steps, with the parser's defaults for omitted thresholds."""
-    defaults = loaded.parser.default_sampling
-    every_m = defaults.every_m if sampling.every_m is None else sampling.every_m
-    every_deg = defaults.every_deg if sampling.every_deg is None else sampling.every_deg
-    return curation.Sampled(sample_steps(cached_steps(memo, loaded), every_m, every_deg), every_m, every_deg)
+    return curation.sample(Traversal.of(loaded), sampling.every_m, sampling.every_deg, cached_steps(memo, loaded))
 
 
 @router.get("/trajectories/{traj_id}/sample", response_class=Response, responses=JSON)
