@@ -1,0 +1,151 @@
+"""The viewer's **Curation** folder: match the active trajectory's sampled poses in another loaded
+traversal (Eq. 3.1), show the matched poses and match lines, and download the curation exports.
+
+The maths are the pipelines of ``odoviz_server/curation.py`` (as the API and CLI use them); this
+module only turns their results into scene nodes and files for the browser.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from odoviz_server import curation
+from odoviz_server.errors import OdovizError
+from odoviz_server.exports import Traversal, dumps
+from odoviz_server.matching import Matches, MatchParams
+from odoviz_server.viewer.layers import TrajectoryLayer
+
+NONE = "(none)"
+#: Colours of the match lines and of the matched poses of the target (blue, as the selection).
+LINE_RGB = (40, 110, 255)
+MATCHED_RGB = (40, 110, 255)
+#: Most match lines drawn (lines cost ~10x points in the browser, VISER.md §7).
+MAX_LINES = 10_000
+
+
+def match_segments(reference: np.ndarray, queries: np.ndarray, target: np.ndarray,
+                   matches: np.ndarray) -> np.ndarray:
+    """(M, 2, 3) float32 segments from each matched query pose to its match.
+
+    Args:
+        reference: (N, 3) scene positions of the reference trajectory.
+        queries: (Q,) pose positions in the reference.
+        target: (T, 3) scene positions of the target trajectory.
+        matches: (Q,) pose positions in the target, -1 where unmatched.
+    """
+    hit = matches >= 0
+    return np.stack([reference[queries[hit]], target[matches[hit]]], axis=1).astype(np.float32)
+
+
+class CurationPanel:
+    """GUI of one session for matching and exports.
+
+    Args:
+        gui: the client's ``client.gui``.
+        scene: the client's ``client.scene`` (match lines and matched poses are drawn there).
+        layers: called for the session's current layers (the active one first).
+        download: ``client.send_file_download``.
+        data_root: exported paths are written relative to it.
+    """
+
+    def __init__(self, gui: Any, scene: Any, layers: Callable[[], Sequence[TrajectoryLayer]],
+                 download: Callable[[str, bytes], None], data_root: Path) -> None:
+        self.scene, self.layers, self.download, self.data_root = scene, layers, download, data_root
+        self.result: tuple[TrajectoryLayer, TrajectoryLayer, Matches] | None = None
+        self._lines: Any = None
+        self._matched: Any = None
+        with gui.add_folder("Curation"):
+            self.target = gui.add_dropdown("Match against", options=(NONE,), initial_value=NONE)
+            self.button = gui.add_button("Match")
+            self.status = gui.add_markdown("Matched: —")
+            self.samples = gui.add_button("Download samples")
+            self.pairs = gui.add_button("Download correspondences")
+        self.button.on_click(lambda _: self.match())
+        self.samples.on_click(lambda _: self.export_samples())
+        self.pairs.on_click(lambda _: self.export_correspondences())
+
+    def refresh_targets(self) -> None:
+        """Offer every loaded trajectory but the active one as a target."""
+        options = tuple(layer.label for layer in list(self.layers())[1:]) or (NONE,)
+        self.target.options = options
+        if self.target.value not in options:
+            self.target.value = options[0]
+
+    def match(self) -> Matches | None:
+        """Match the active trajectory's sampled poses in the chosen target and draw the result."""
+        pair = self._pair()
+        if pair is None:
+            self.status.content = "Matched: load a second traversal and choose it in *Match against*."
+            return None
+        reference, target = pair
+        try:
+            (found,) = curation.match(_traversal(reference), reference.sampled, [_traversal(target)], MatchParams())
+        except OdovizError as e:
+            self.status.content = f"Matched: none — {e.message}"
+            return None
+        self.result = (reference, target, found)
+        self.redraw()
+        median = np.nanmedian(found.delta_m) if found.matched.any() else float("nan")
+        self.status.content = (f"Matched: {int(found.matched.sum())} of {len(found.queries)} sampled poses "
+                               f"(median Δd {median:.2f} m)")
+        return found
+
+    def redraw(self) -> None:
+        """Draw (again) the match lines and matched poses at the layers' current scene positions."""
+        self._remove()
+        if self.result is None:
+            return
+        reference, target, found = self.result
+        segments = match_segments(reference.positions, found.queries, target.positions, found.matches)
+        if len(segments) == 0:
+            return
+        segments = segments[:MAX_LINES]
+        self._lines = self.scene.add_line_segments("/curation/match_lines", points=segments, colors=LINE_RGB,
+                                                   thickness=2.0, thickness_units="screen")
+        size = max(target.point_size * 3.0, 0.05)
+        self._matched = self.scene.add_point_cloud("/curation/matched", points=segments[:, 1],
+                                                   colors=MATCHED_RGB, point_size=size, precision="float32")
+
+    def export_samples(self) -> bytes | None:
+        """Send the active trajectory's sampled poses as a JSON download."""
+        layers = self.layers()
+        if not layers:
+            return None
+        layer = layers[0]
+        sampled = curation.Sampled(layer.sampled, layer.every_m, layer.every_deg)
+        data = dumps(curation.sampled_export(_traversal(layer), sampled, self.data_root))
+        self.download(f"sampled_poses_{layer.loaded.id}.json", data)
+        return data
+
+    def export_correspondences(self) -> bytes | None:
+        """Send the last match as a correspondences JSON download (matching first if needed)."""
+        if self.result is None:
+            self.match()
+        if self.result is None:
+            return None
+        reference, target, found = self.result
+        sampling = {"every_m": reference.every_m, "every_deg": reference.every_deg}
+        record = curation.correspondences_export(_traversal(reference), [_traversal(target)], [found], sampling,
+                                                 MatchParams(), None, self.data_root)
+        data = dumps(record)
+        self.download(f"correspondences_{reference.loaded.id}.json", data)
+        return data
+
+    def _pair(self) -> tuple[TrajectoryLayer, TrajectoryLayer] | None:
+        layers = list(self.layers())
+        target = next((la for la in layers[1:] if la.label == self.target.value), None)
+        return None if not layers or target is None else (layers[0], target)
+
+    def _remove(self) -> None:
+        for handle in (self._lines, self._matched):
+            if handle is not None:
+                handle.remove()
+        self._lines = self._matched = None
+
+
+def _traversal(layer: TrajectoryLayer) -> Traversal:
+    return Traversal.of(layer.loaded)

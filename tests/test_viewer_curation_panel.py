@@ -1,0 +1,119 @@
+"""The viewer's Curation folder on two real RobotCar runs: the same matches as the pipeline, one
+line per match at the layers' scene positions, and exports a data loader reads back."""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import orjson
+import pytest
+
+from odoviz_server import curation
+from odoviz_server.api.curation import cached_steps
+from odoviz_server.exports import Traversal
+from odoviz_server.matching import MatchParams
+from odoviz_server.memo import Memo
+from odoviz_server.registry import build_registry
+from odoviz_server.store import TrajectoryStore
+from odoviz_server.viewer.curation_panel import NONE, CurationPanel, match_segments
+from odoviz_server.viewer.layers import TrajectoryLayer, View
+
+DAY = "oxford_robotcar/2014-12-02-15-30-08/gps/ins.csv"
+NIGHT = "oxford_robotcar/2014-12-10-18-10-50/gps/ins.csv"
+
+
+class Fake:
+    """Records every ``add_*`` call of a viser GUI or scene API and returns settable handles."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, dict[str, Any]]] = []
+
+    def add_folder(self, label: str) -> Any:
+        return contextlib.nullcontext()
+
+    def __getattr__(self, name: str) -> Any:
+        def add(*args: Any, **kwargs: Any) -> Any:
+            self.calls.append((name, {"args": args, **kwargs}))
+            handle = SimpleNamespace(value=kwargs.get("initial_value"), options=kwargs.get("options"), content="",
+                                     remove=lambda: self.calls.append(("remove", {})))
+            handle.on_click = lambda fn: fn
+            handle.on_update = lambda fn: fn
+            return handle
+        return add
+
+
+def test_match_segments_join_matched_queries_only() -> None:
+    ref = np.arange(12.0).reshape(4, 3)
+    tgt = -np.arange(9.0).reshape(3, 3)
+    seg = match_segments(ref, np.array([0, 2, 3]), tgt, np.array([2, -1, 0]))
+    assert seg.shape == (2, 2, 3) and seg.dtype == np.float32
+    assert seg[0].tolist() == [ref[0].tolist(), tgt[2].tolist()] and seg[1].tolist() == [ref[3].tolist(), tgt[0].tolist()]
+
+
+@pytest.fixture()
+def layers(shared_data: Path, tmp_path: Path) -> list[TrajectoryLayer]:
+    store = TrajectoryStore(build_registry(use_entry_points=False), tmp_path / "cache", data_root=shared_data)
+    memo, scene, made = Memo(), Fake(), []
+    origin = None
+    for slot, relative in enumerate((DAY, NIGHT)):
+        loaded = store.open(shared_data / relative)
+        layer = TrajectoryLayer(scene, slot, loaded, cached_steps(memo, loaded), lambda *_: None)
+        origin = layer.place(View(), origin)
+        layer.draw(0.5, 1.0)
+        made.append(layer)
+    return made
+
+
+def test_match_draws_one_line_per_match_and_exports(layers: list[TrajectoryLayer], shared_data: Path) -> None:
+    gui, scene, downloads = Fake(), Fake(), []
+    panel = CurationPanel(gui, scene, lambda: layers, lambda name, data: downloads.append((name, data)), shared_data)
+    assert panel.match() is None and "second traversal" in panel.status.content  # no target chosen yet
+    panel.refresh_targets()
+    assert panel.target.options == (layers[1].label,) and panel.target.value == layers[1].label
+    found = panel.match()
+    assert found is not None
+    reference, target = layers
+    (direct,) = curation.match(Traversal.of(reference.loaded), reference.sampled, [Traversal.of(target.loaded)],
+                               MatchParams())
+    assert found.matches.tolist() == direct.matches.tolist() and found.matched.sum() > 0
+    (name, kwargs), = [c for c in scene.calls if c[0] == "add_line_segments"]
+    assert len(kwargs["points"]) == int(found.matched.sum())
+    first = int(np.flatnonzero(found.matched)[0])
+    np.testing.assert_allclose(kwargs["points"][0], [reference.positions[found.queries[first]],
+                                                     target.positions[found.matches[first]]])
+    assert f"Matched: {int(found.matched.sum())} of {len(found.queries)}" in panel.status.content
+
+    pairs = orjson.loads(panel.export_correspondences() or b"")
+    assert pairs["kind"] == "correspondences" and pairs["provenance"]["traversals"][0]["source"] == DAY
+    samples = orjson.loads(panel.export_samples() or b"")
+    assert samples["count"] == len(reference.sampled)
+    assert [n for n, _ in downloads] == [f"correspondences_{reference.loaded.id}.json",
+                                         f"sampled_poses_{reference.loaded.id}.json"]
+
+
+def test_without_a_second_trajectory_nothing_is_drawn(layers: list[TrajectoryLayer], shared_data: Path) -> None:
+    gui, scene = Fake(), Fake()
+    panel = CurationPanel(gui, scene, lambda: layers[:1], lambda *_: None, shared_data)
+    panel.refresh_targets()
+    assert panel.target.options == (NONE,) and panel.match() is None
+    assert panel.export_correspondences() is None
+    assert not [c for c in scene.calls if c[0] == "add_line_segments"]
+
+
+def test_lines_follow_time_on_z(layers: list[TrajectoryLayer], shared_data: Path) -> None:
+    scene = Fake()
+    panel = CurationPanel(Fake(), scene, lambda: layers, lambda *_: None, shared_data)
+    panel.refresh_targets()
+    found = panel.match()
+    assert found is not None
+    origin = layers[0].place(View("index", 0.01), None)
+    layers[1].place(View("index", 0.01), origin)
+    panel.redraw()
+    *_, (name, kwargs) = [c for c in scene.calls if c[0] == "add_line_segments"]
+    first = int(np.flatnonzero(found.matched)[0])
+    assert kwargs["points"][0][1][2] == pytest.approx(layers[1].positions[found.matches[first]][2])
+    assert ("remove", {}) in scene.calls  # the old lines went first
