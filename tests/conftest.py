@@ -26,3 +26,11 @@ def shared_data() -> Path:
 def registry() -> Registry:
     """A fresh registry with the built-in plugins only (no entry points, no folders)."""
     return build_registry(use_entry_points=False)
+
+
+@pytest.fixture(scope="session")
+def demo_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The full demo data root (with images), generated once per test session (~15 s)."""
+    from odoviz_server.demo import generate
+
+    return generate(tmp_path_factory.mktemp("demo") / "demo", images=True)

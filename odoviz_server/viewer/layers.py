@@ -7,12 +7,19 @@ as clickable markers.
 * Markers: the adaptively sampled poses (at most :data:`MAX_MARKERS`), small boxes pointing along
   the direction of travel, one ``add_batched_meshes_simple`` call; a click gives ``instance_index``.
 
-Moving the time-on-z controls reassigns the handles' positions (same sizes, so the client updates
-in place); resampling changes the marker count, so the marker batch is replaced.
+* Point cloud (a trajectory's ``point_cloud``, e.g. NVM): the same offsets, decimated to
+  :data:`MAX_POINTS`, coloured by viridis of depth (:func:`cloud_depths`) with the colour range
+  ending at a percentile.
+* Camera frustums at the sampled poses around the selected one (at most 2·window + 1), looking
+  along the direction of travel.
+
+Moving the time-on-z or offset controls reassigns the handles' positions (same sizes, so the client
+updates in place); resampling changes the marker count, so the marker batch is replaced.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -20,26 +27,34 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from odoviz_server.parser import Parser
+from odoviz_server.rotations import matrix_to_wxyz
 from odoviz_server.sampling import sample_steps
 from odoviz_server.store import LoadedTrajectory
 from odoviz_server.viewer.geometry import (
     ViewOffsets,
+    apply_offsets,
     decimate,
     gradient_colors,
     scene_positions,
     trajectory_palette,
+    viridis_colors,
 )
 
 if TYPE_CHECKING:
     from viser import SceneApi
 
     from odoviz_server.sampling import Steps
+    from odoviz_server.trajectory import Trajectory
 
 #: Most points drawn per trajectory; 1,000,000 poses load without freezing the browser.
 MAX_POINTS = 200_000
 #: Most pose markers drawn per trajectory (each is an instanced mesh).
 MAX_MARKERS = 20_000
 SELECTED_RGB = (30, 110, 255)
+FRUSTUM_RGB = (40, 40, 40)
+#: Vertical field of view (radians) and aspect of the camera frustums drawn around the selection.
+FRUSTUM_FOV = math.radians(50.0)
+FRUSTUM_ASPECT = 4 / 3
 #: A unit box along +x (length 1, width and height 0.5): 8 vertices, 12 triangles.
 BOX_VERTICES = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.25, 0.25) for z in (-0.25, 0.25)],
                         np.float32)
@@ -73,7 +88,9 @@ class TrajectoryLayer:
                  on_pick: PickHandler) -> None:
         self.scene, self.slot, self.loaded, self.steps, self.on_pick = scene, slot, loaded, steps, on_pick
         trajectory = loaded.trajectory
-        self.offsets = view_offsets(loaded.parser)
+        #: The parser's offsets (what "Reset to parser defaults" restores) and the ones in use.
+        self.default_offsets = view_offsets(loaded.parser)
+        self.offsets = self.default_offsets
         defaults = loaded.parser.default_sampling
         self.every_m, self.every_deg = float(defaults.every_m), float(defaults.every_deg)
         #: (P,) positions in the trajectory of the poses drawn as points (set by the first ``place``).
@@ -87,6 +104,15 @@ class TrajectoryLayer:
         self._cloud: Any = None
         self._marker_handle: Any = None
         self.marker_size = 1.0
+        self.point_size = 0.1
+        #: Sampled poses each side of the selection drawn as camera frustums (0 = none).
+        self.frustum_window = 0
+        self._frustums: list[Any] = []
+        #: Point cloud shown (when the trajectory has one) and its colour range's top percentile.
+        self.cloud_shown, self.cloud_percentile = True, 90.0
+        self._depth_cloud: Any = None
+        self._cloud_drawn = np.zeros(0, np.int64)
+        self._view, self._origin = View(), np.zeros(3)
 
     @property
     def name(self) -> str:
@@ -107,6 +133,7 @@ class TrajectoryLayer:
             shown = np.flatnonzero(finite)
             self.drawn = shown[decimate(len(shown), MAX_POINTS)]
         self.positions = np.where(finite[:, None], positions, 0.0).astype(np.float32)
+        self._view, self._origin = view, np.asarray(used, np.float64)
         return np.asarray(used)
 
     def extent_m(self) -> tuple[np.ndarray, np.ndarray]:
@@ -118,11 +145,12 @@ class TrajectoryLayer:
 
     def draw(self, point_size: float, marker_size: float) -> None:
         """Add the point cloud and the markers to the scene (the positions must be placed)."""
-        self.marker_size = marker_size
+        self.marker_size, self.point_size = marker_size, point_size
         self._cloud = self.scene.add_point_cloud(
             f"{self.name}/poses", points=self.positions[self.drawn], colors=self.colors[self.drawn],
             point_size=point_size, point_shape="circle", precision="float32")
         self.resample(self.every_m, self.every_deg)
+        self._draw_point_cloud()
 
     def move(self) -> None:
         """Send the newly placed positions to the existing handles."""
@@ -131,6 +159,9 @@ class TrajectoryLayer:
         if self._marker_handle is not None and len(self.markers):
             self._marker_handle.batched_positions = self.positions[self.markers]
             self._marker_handle.batched_wxyzs = self._orientations()
+        if self._depth_cloud is not None:
+            self._depth_cloud.points = self._cloud_points()
+        self._draw_frustums()
 
     def resample(self, every_m: float, every_deg: float) -> int:
         """Adaptive sampling with these thresholds and the markers redrawn; returns how many poses
@@ -146,13 +177,52 @@ class TrajectoryLayer:
         self.selected = pose
         if self._marker_handle is not None and len(self.markers):
             self._marker_handle.batched_colors = self._marker_colors()
+        self._draw_frustums()
 
     def remove(self) -> None:
         """Take this trajectory out of the scene."""
-        for handle in (self._cloud, self._marker_handle):
+        for handle in (self._cloud, self._marker_handle, self._depth_cloud, *self._frustums):
             if handle is not None:
                 handle.remove()
-        self._cloud = self._marker_handle = None
+        self._cloud = self._marker_handle = self._depth_cloud = None
+        self._frustums = []
+
+    # -- Scene folder settings -------------------------------------------------------------------
+    def set_point_size(self, size: float) -> None:
+        """Point size (m) of the poses and of the point cloud."""
+        self.point_size = size
+        for handle in (self._cloud, self._depth_cloud):
+            if handle is not None:
+                handle.point_size = size
+
+    def set_marker_size(self, size: float) -> None:
+        """Marker length (m); the marker batch and the frustums are redrawn."""
+        if size != self.marker_size:
+            self.marker_size = size
+            if self._cloud is not None:
+                self._draw_markers()
+                self._draw_frustums()
+
+    def set_frustum_window(self, window: int) -> None:
+        """Draw camera frustums at ``window`` sampled poses each side of the selection (0: none)."""
+        self.frustum_window = max(int(window), 0)
+        self._draw_frustums()
+
+    def set_cloud(self, shown: bool, percentile: float) -> None:
+        """Show or hide the point cloud; recolour it when the percentile changes."""
+        changed = percentile != self.cloud_percentile
+        self.cloud_shown, self.cloud_percentile = shown, percentile
+        if self._depth_cloud is None:
+            self._draw_point_cloud()
+            return
+        self._depth_cloud.visible = shown
+        if changed:
+            self._depth_cloud.colors = self._cloud_colors()
+
+    @property
+    def frustum_poses(self) -> np.ndarray:
+        """Pose positions that have a frustum now (see :func:`frustum_window`)."""
+        return frustum_window(self.sampled, self.selected, self.frustum_window)
 
     # -- internals -------------------------------------------------------------------------------
     def _draw_markers(self) -> None:
@@ -174,6 +244,39 @@ class TrajectoryLayer:
                 self.on_pick(self, int(markers[index]))
 
         self._marker_handle = handle
+
+    def _draw_point_cloud(self) -> None:
+        cloud = self.loaded.trajectory.point_cloud
+        if self._depth_cloud is not None or cloud is None or len(cloud) == 0 or not self.cloud_shown \
+                or self._cloud is None:
+            return
+        self._cloud_drawn = decimate(len(cloud), MAX_POINTS)
+        self._depth_cloud = self.scene.add_point_cloud(
+            f"{self.name}/cloud", points=self._cloud_points(), colors=self._cloud_colors(),
+            point_size=self.point_size, point_shape="rounded", precision="float32")
+
+    def _cloud_points(self) -> np.ndarray:
+        points = cloud_scene_positions(self.loaded.trajectory, self.offsets, self._view.mode, self._origin)
+        return points[self._cloud_drawn]
+
+    def _cloud_colors(self) -> np.ndarray:
+        depths = cloud_depths(self.loaded.trajectory, self.offsets)[self._cloud_drawn]
+        return viridis_colors(depths, self.cloud_percentile)
+
+    def _draw_frustums(self) -> None:
+        for handle in self._frustums:
+            handle.remove()
+        self._frustums = []
+        poses = self.frustum_poses
+        if len(poses) == 0 or self._cloud is None:
+            return
+        wxyzs = frustum_wxyzs(self.positions, poses)
+        for k, (pose, wxyz) in enumerate(zip(poses, wxyzs, strict=True)):
+            self._frustums.append(self.scene.add_camera_frustum(
+                f"{self.name}/cameras/{k}", FRUSTUM_FOV, FRUSTUM_ASPECT, scale=2.0 * self.marker_size,
+                thickness=0.05 * self.marker_size, color=SELECTED_RGB if pose == self.selected else FRUSTUM_RGB,
+                wxyz=wxyz, position=self.positions[pose].astype(np.float64), cast_shadow=False,
+                receive_shadow=False))
 
     def _marker_colors(self) -> np.ndarray:
         """(K, 3) uint8: the trajectory's gradient, darker, and the selected pose in blue."""
@@ -203,3 +306,73 @@ def sizes_for(extent: float) -> tuple[float, float]:
     """(point size, marker size) in metres for a scene ``extent`` metres across."""
     marker = min(max(extent / 120.0, 0.2), 40.0)
     return marker / 2.5, marker
+
+
+# -- point cloud and frustums (pure) ----------------------------------------------------------------
+def _camera_height(trajectory: Trajectory, offsets: ViewOffsets) -> float:
+    """Mean view-frame z of the valid poses (0 when none)."""
+    view = apply_offsets(trajectory.positions_xyz_m, offsets)
+    good = np.asarray(trajectory.valid, bool) & np.isfinite(view).all(axis=1)
+    return float(view[good, 2].mean()) if good.any() else 0.0
+
+
+def cloud_depths(trajectory: Trajectory, offsets: ViewOffsets) -> np.ndarray:
+    """(M,) depth of each point-cloud point, metres: its distance along the view frame's z from the
+    mean height of the trajectory's cameras (so a street-level model colours by height above or below
+    the cameras, both ways counting as deeper). Empty when the trajectory has no point cloud."""
+    cloud = trajectory.point_cloud
+    if cloud is None:
+        return np.zeros(0)
+    return np.abs(apply_offsets(cloud.xyz_m, offsets)[:, 2] - _camera_height(trajectory, offsets))
+
+
+def cloud_scene_positions(trajectory: Trajectory, offsets: ViewOffsets, mode: str,
+                          origin: np.ndarray) -> np.ndarray:
+    """(M, 3) float32 scene positions of the point cloud: offsets applied, minus ``origin``; in the
+    modes that lift poses (time, index, flat) the cameras' mean height goes to z = 0 (the grid),
+    in ``altitude`` mode z is kept. Non-finite points come out at 0."""
+    cloud = trajectory.point_cloud
+    if cloud is None:
+        return np.zeros((0, 3), np.float32)
+    view = apply_offsets(cloud.xyz_m, offsets)
+    shift = np.asarray(origin, np.float64).reshape(3).copy()
+    if mode != "altitude":
+        shift[2] = _camera_height(trajectory, offsets)
+    view -= shift
+    return np.nan_to_num(view, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+
+
+def frustum_window(sampled: np.ndarray, selected: int | None, window: int) -> np.ndarray:
+    """Sorted pose positions to draw frustums at: the selected pose and up to ``window`` sampled
+    poses before and after it (at most 2·window + 1); empty when nothing is selected or window <= 0."""
+    if selected is None or window <= 0:
+        return np.zeros(0, np.int64)
+    s = np.asarray(sampled, np.int64)
+    before, after = s[s < selected][-window:], s[s > selected][:window]
+    return np.concatenate([before, [selected], after]).astype(np.int64)
+
+
+def frustum_wxyzs(positions: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """(K, 4) wxyz of camera frustums at ``poses`` looking horizontally along the direction of
+    travel (viser frustums use the OpenCV convention: +z forward, +x right, +y down; the scene is z-up).
+
+    The travel direction at each pose is towards the next pose of ``poses`` (the last looks on from
+    the one before); with one pose, from its previous to its next position in ``positions`` (N, 3).
+    A pose that does not move looks along +x.
+    """
+    p = np.asarray(positions, np.float64)
+    idx = np.asarray(poses, np.int64)
+    if len(idx) >= 2:
+        delta = np.diff(p[idx], axis=0)
+        delta = np.vstack([delta, delta[-1:]])
+    elif len(idx) == 1:
+        i = int(idx[0])
+        delta = p[min(i + 1, len(p) - 1)][None] - p[max(i - 1, 0)][None]
+    else:
+        return np.zeros((0, 4))
+    yaw = np.arctan2(delta[:, 1], delta[:, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    forward = np.column_stack([c, s, np.zeros_like(c)])
+    right = np.column_stack([s, -c, np.zeros_like(c)])
+    down = np.tile([0.0, 0.0, -1.0], (len(c), 1))
+    return matrix_to_wxyz(np.stack([right, down, forward], axis=-1))

@@ -4,7 +4,8 @@ Labels are a contract (tests, docs/viewer.md): folder "Data" (markdown of the cu
 dropdowns "Folder", "File", text "Path", dropdown "Parser", button "Load", markdown of what is
 loaded), folder "Time on z" (dropdown "Mode", slider "Rate"), folder "Sampling" (dropdown
 "Trajectory", sliders "Every m", "Every deg", markdown "Sampled: N of M poses"), folder "Selection"
-(markdown table, image). Panels hold widgets only; what a change means is the session's business,
+(dropdown "Camera", checkbox "Pin", buttons "Previous", "Next", markdown table, images "Image" and
+"Mini-map"). Panels hold widgets only; what a change means is the session's business,
 reached through the callbacks they are given.
 """
 
@@ -20,12 +21,16 @@ import numpy as np
 
 from odoviz_server.errors import OdovizError
 from odoviz_server.viewer.browse import HERE, list_folder, navigate
+from odoviz_server.viewer.minimap import Minimap
 
 MODES = ("time", "index", "flat", "altitude")
 NO_FILES = "(no files)"
 NONE_LOADED = "(none)"
 #: The "Every deg" slider's top value stands for ∞ (never sample by heading).
 DEG_INFINITY = 180.0
+NO_CAMERA = "(no images)"
+#: (width, height) of the selection's mini-map, pixels.
+MINIMAP_SIZE = (256, 256)
 IDLE_SELECTION = "Click a pose marker (or near a trajectory) to see its details here."
 
 
@@ -166,13 +171,42 @@ class SamplingPanel:
 
 
 class SelectionPanel:
-    """Folder "Selection": the selected pose's details and its image."""
+    """Folder "Selection": dropdown "Camera" (the selected trajectory's cameras), checkbox "Pin",
+    buttons "Previous" / "Next", the selected pose's details, its image and the "Mini-map" (the
+    trajectory's ground track, north up, the pose marked with its heading; bare track, no tiles).
+
+    Callbacks are attached by :meth:`bind`, after the session exists.
+    """
 
     def __init__(self, gui: Any) -> None:
+        self._quiet = False
+        self._maps: dict[Any, Minimap] = {}
         with gui.add_folder("Selection"):
+            self.camera = gui.add_dropdown("Camera", (NO_CAMERA,), disabled=True,
+                                           hint="whose image the panel shows")
+            self.pin = gui.add_checkbox("Pin", initial_value=False,
+                                        hint="keep this selection: clicks in the scene do not change it")
+            self.previous = gui.add_button("Previous", hint="the previous pose (hotkey P)")
+            self.next = gui.add_button("Next", hint="the next pose (hotkey N)")
             self.details = gui.add_markdown(IDLE_SELECTION)
             self.image = gui.add_image(np.full((48, 64, 3), 200, np.uint8), label="Image", format="jpeg",
                                        visible=False)
+            self.minimap = gui.add_image(np.full((8, 8, 3), 245, np.uint8), label="Mini-map", format="png",
+                                         visible=False)
+
+    def bind(self, on_step: Callable[[int], object], on_pin: Callable[[bool], object],
+             on_camera: Callable[[str | None], object]) -> None:
+        """``on_step(±1)`` for Previous/Next, ``on_pin(pinned)``, ``on_camera(name or None)``."""
+        self.previous.on_click(lambda _: on_step(-1))
+        self.next.on_click(lambda _: on_step(1))
+        self.pin.on_update(lambda _: None if self._quiet else on_pin(bool(self.pin.value)))
+
+        def camera_changed(_: Any) -> None:
+            if not self._quiet:
+                value = str(self.camera.value)
+                on_camera(None if value == NO_CAMERA else value)
+
+        self.camera.on_update(camera_changed)
 
     def show(self, markdown: str, image: np.ndarray | None) -> None:
         self.details.content = markdown
@@ -182,6 +216,43 @@ class SelectionPanel:
             self.image.image = image
             self.image.visible = True
 
+    def show_cameras(self, cameras: Sequence[str], chosen: str | None) -> None:
+        """Offer ``cameras`` with ``chosen`` picked, without calling back."""
+        self._quiet = True
+        try:
+            options = tuple(cameras) or (NO_CAMERA,)
+            if tuple(self.camera.options) != options:
+                self.camera.options = options
+            value = chosen if chosen in options else options[0]
+            if self.camera.value != value:
+                self.camera.value = value
+            self.camera.disabled = not cameras
+        finally:
+            self._quiet = False
+
+    def show_pinned(self, pinned: bool) -> None:
+        """Tick or clear "Pin" without calling back."""
+        self._quiet = True
+        try:
+            if bool(self.pin.value) != pinned:
+                self.pin.value = pinned
+        finally:
+            self._quiet = False
+
+    def show_minimap(self, key: Any, xy: Callable[[], np.ndarray], lonlat: bool, pose: int,
+                     heading_deg: float | None) -> None:
+        """Mark ``pose`` on the track ``key`` names; ``xy()`` (N, 2) is called only the first time a
+        key is seen (the track is drawn once and cached, see :class:`~odoviz_server.viewer.minimap.Minimap`)."""
+        track = self._maps.get(key)
+        if track is None:
+            track = self._maps[key] = Minimap(xy(), MINIMAP_SIZE, lonlat=lonlat)
+        self.minimap.image = track.render(pose, heading_deg)
+        self.minimap.visible = True
+
+    def forget_minimaps(self) -> None:
+        self._maps.clear()
+
     def clear(self) -> None:
         self.details.content = IDLE_SELECTION
         self.image.visible = False
+        self.minimap.visible = False

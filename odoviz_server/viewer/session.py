@@ -19,25 +19,39 @@ import numpy as np
 
 from odoviz_server.api.curation import cached_steps
 from odoviz_server.errors import OdovizError
-from odoviz_server.images import default_camera, pose_image
+from odoviz_server.images import cameras_of, default_camera
 from odoviz_server.memo import Memo
 from odoviz_server.paths import resolve_in_root
 from odoviz_server.registry import Registry
 from odoviz_server.store import TrajectoryStore
-from odoviz_server.viewer.geometry import nearest_pose_to_ray
+from odoviz_server.viewer import session_state
+from odoviz_server.viewer.curation_panel import CurationPanel
+from odoviz_server.viewer.geometry import ViewOffsets, follow_camera
 from odoviz_server.viewer.layers import TrajectoryLayer, View, sizes_for
+from odoviz_server.viewer.offsets_panel import OffsetsPanel
 from odoviz_server.viewer.panels import DataPanel, SamplingPanel, SelectionPanel, TimePanel
+from odoviz_server.viewer.picking import (
+    camera_picture,
+    gps_track,
+    nearest_drawn_pose,
+    scene_heading,
+    scene_track,
+)
+from odoviz_server.viewer.playback import AnimatePanel, Player, add_step_keys, step_pose
+from odoviz_server.viewer.scene_panel import ScenePanel, SceneSettings, scene_extent, top_camera
 from odoviz_server.viewer.selection import details_markdown
+from odoviz_server.viewer.state import (
+    SaveTracker,
+    StatePanel,
+    ViewerState,
+    Watcher,
+)
 
 if TYPE_CHECKING:
     from viser import ClientHandle
 
-#: Largest side of the image shown in the selection panel, pixels.
-IMAGE_MAX_SIZE = 480
 #: A scene click this soon after a marker click is the same click (viser sends both).
 CLICK_DEBOUNCE_S = 0.5
-#: A click selects the nearest drawn pose only within this angle of the click ray (radians).
-PICK_MAX_ANGLE = 0.03
 
 
 @dataclass(frozen=True)
@@ -74,7 +88,25 @@ class Session:
         self.time = TimePanel(gui, self.set_view, rate=self.view.rate)
         self.sampling = SamplingPanel(gui, self.resample, self.activate)
         self.selection = SelectionPanel(gui)
+        self.offsets_panel = OffsetsPanel(gui, self.set_offsets, self.reset_offsets)
+        self.scene_panel = ScenePanel(gui, client.scene, self.set_scene, self.preset_view)
+        self.curation = CurationPanel(gui, client.scene, self.layers_active_first, client.send_file_download,
+                                      context.data_root)
         client.scene.on_click()(self._scene_click)
+        self.pinned = False
+        self.camera_name: str | None = None
+        self._heading = 0.0
+        self.selection.bind(self.step, self.set_pinned, self.set_camera)
+        self.animate = AnimatePanel(gui, self.toggle_play)
+        self.player = Player(self._play_step, lambda: self.animate.delay_ms / 1000.0,
+                             lambda: self.animate.show_playing(False))
+        self.step_keys = add_step_keys(gui, self.step)
+        self.tracker = SaveTracker()
+        self._stored: ViewerState | None = None
+        self.state_panel = StatePanel(gui, self.save, self.download_state, self.import_state, self.restore_saved)
+        self.watcher = Watcher(lambda: session_state.watch(self))
+        threading.Thread(target=session_state.probe_storage, args=(self,), name="odoviz-storage-probe",
+                         daemon=True).start()
 
     # -- actions (GUI callbacks; also called directly by tests) -----------------------------------
     def load(self, relative: str, parser: str | None = None) -> TrajectoryLayer | None:
@@ -103,6 +135,7 @@ class Session:
             self._activate(layer)
             if first:
                 self._frame_camera()
+            self._scene_loaded(layer)
             elapsed = time.perf_counter() - started
             self.data.show_loaded([la.label for la in self.layers],
                                   f"Drew {len(loaded.trajectory)} poses of `{relative}` in {elapsed:.2f} s.")
@@ -117,6 +150,7 @@ class Session:
             with self.client.atomic():
                 for layer in self.layers:
                     layer.move()
+                self.curation.redraw()
 
     def resample(self, every_m: float, every_deg: float) -> None:
         """Adaptive sampling of the active trajectory with new thresholds (the sliders moved)."""
@@ -142,10 +176,11 @@ class Session:
             for other in self.layers:
                 other.select(pose if other is layer else None)
             markdown = details_markdown(layer.loaded, pose, layer.label)
-        self.selection.show(markdown, pose_picture(layer, pose, self.context.data_root))
+        self._show_selection(layer, pose, markdown)
 
     def close(self) -> None:
         """Forget everything (the client has gone); late callbacks then do nothing."""
+        self._stop_threads()
         with self.lock:
             self.closed = True
             for layer in self.layers:
@@ -156,6 +191,8 @@ class Session:
     # -- internals -------------------------------------------------------------------------------
     def _activate(self, layer: TrajectoryLayer) -> None:
         self.active = layer
+        self.curation.refresh_targets()
+        self.offsets_panel.show(layer.label, layer.offsets)
         self.sampling.show([la.label for la in self.layers] or [layer.label], layer.label,
                            layer.every_m, layer.every_deg)
         self.sampling.show_count(len(layer.sampled), len(layer.loaded.trajectory), layer.every_m,
@@ -163,7 +200,7 @@ class Session:
 
     def _pick(self, layer: TrajectoryLayer, pose: int) -> None:
         self._last_marker_pick = time.monotonic()
-        self.select(layer, pose)
+        self._select_unless_pinned(layer, pose)
 
     def _scene_click(self, event: Any) -> None:
         """A click anywhere: select the drawn pose nearest the click ray (points are not clickable)."""
@@ -172,7 +209,7 @@ class Session:
         with self.lock:
             hit = nearest_drawn_pose(self.layers, np.asarray(event.ray_origin), np.asarray(event.ray_direction))
         if hit is not None:
-            self.select(*hit)
+            self._select_unless_pinned(*hit)
 
     def _frame_camera(self) -> None:
         """Look at the drawn trajectories obliquely from the south, all in view."""
@@ -194,32 +231,202 @@ class Session:
             self.data.show_loaded([la.label for la in self.layers], message)
         self.client.add_notification("Load failed", message, color="red", auto_close_seconds=8.0)
 
+    # -- Offsets and Scene folders ---------------------------------------------------------------
+    def set_offsets(self, offsets: ViewOffsets, label: str | None = None) -> None:
+        """Place trajectory ``label`` (None: the active one) with ``offsets`` (rotations snapped to
+        45°) and move its drawn handles at once; the grid follows the new extent."""
+        with self.lock:
+            layer = self._layer(label)
+            if layer is None or self.closed:
+                return
+            layer.offsets = offsets.snapped()
+            layer.place(self.view, self.origin)
+            with self.client.atomic():
+                layer.move()
+                self.curation.redraw()
+            self.scene_panel.fit(self._extent(), self.scene_panel.read())
 
-def nearest_drawn_pose(layers: list[TrajectoryLayer], origin: np.ndarray,
-                       direction: np.ndarray) -> tuple[TrajectoryLayer, int] | None:
-    """The (layer, pose position) of the drawn point nearest a click ray, within
-    :data:`PICK_MAX_ANGLE` of it as seen from the ray's origin; None when nothing is that close."""
-    unit = direction / (np.linalg.norm(direction) or 1.0)
-    best: tuple[float, TrajectoryLayer, int] | None = None
-    for layer in layers:
-        points = layer.positions[layer.drawn].astype(np.float64)
-        i = nearest_pose_to_ray(points, origin, unit)
-        if i is None:
-            continue
-        v = points[i] - origin
-        along = float(v @ unit)
-        angle = float(np.linalg.norm(v - along * unit)) / max(along, 1e-9)
-        if angle <= PICK_MAX_ANGLE and (best is None or angle < best[0]):
-            best = (angle, layer, int(layer.drawn[i]))
-    return None if best is None else (best[1], best[2])
+    def reset_offsets(self, label: str | None = None) -> None:
+        """Give trajectory ``label`` (None: the active one) its parser's default offsets again."""
+        with self.lock:
+            layer = self._layer(label)
+            if layer is None:
+                return
+            self.set_offsets(layer.default_offsets, layer.label)
+            if layer is self.active:
+                self.offsets_panel.show(layer.label, layer.offsets)
+
+    def set_scene(self, settings: SceneSettings) -> None:
+        """Apply the Scene folder's settings to the grid, light and every trajectory."""
+        with self.lock:
+            if self.closed:
+                return
+            with self.client.atomic():
+                self.scene_panel.fit(self._extent(), settings)
+                for layer in self.layers:
+                    self._apply_scene(layer, settings)
+
+    def preset_view(self, name: str) -> None:
+        """Camera preset around everything drawn: "oblique" (the view after the first load) or
+        "top" (straight down, north up). Nothing happens before a load."""
+        with self.lock:
+            extent = self._extent()
+            if extent is None:
+                return
+            if name == "oblique":
+                self._frame_camera()
+                return
+            position, look_at = top_camera(*extent)
+            size = float(np.max(extent[1] - extent[0])) or 10.0
+            with self.client.atomic():
+                self.client.camera.far = max(1000.0, 20.0 * size)
+                self.client.camera.up_direction = (0.0, 0.0, 1.0)
+                self.client.camera.position = tuple(position)
+                self.client.camera.look_at = tuple(look_at)
+
+    def _layer(self, label: str | None) -> TrajectoryLayer | None:
+        if label is None:
+            return self.active
+        return next((la for la in self.layers if la.label == label), None)
+
+    def _extent(self) -> tuple[np.ndarray, np.ndarray] | None:
+        return scene_extent([la.extent_m() for la in self.layers])
+
+    def _scene_loaded(self, layer: TrajectoryLayer) -> None:
+        """A new trajectory is drawn: give it the Scene folder's settings, fit the grid to all."""
+        settings = self.scene_panel.read()
+        self._apply_scene(layer, settings)
+        self.scene_panel.show_cloud_controls(any(la.loaded.trajectory.point_cloud is not None for la in self.layers))
+        self.scene_panel.fit(self._extent(), settings)
+
+    def _apply_scene(self, layer: TrajectoryLayer, settings: SceneSettings) -> None:
+        point, marker = self.sizes or sizes_for(0.0)
+        layer.set_point_size(point * settings.point_scale)
+        layer.set_marker_size(marker * settings.marker_scale)
+        layer.set_cloud(settings.cloud, settings.percentile)
+        if layer.frustum_window != settings.frustum_window:
+            layer.set_frustum_window(settings.frustum_window)
+
+    # -- selection extras, replay, save/restore (playback.py, state.py) --------------------------
+    def step(self, delta: int, wrap: bool = False) -> int | None:
+        """Select the pose ``delta`` places from the selected one along the "Step over" sequence
+        (the selected trajectory, else the active one); clamped at the ends unless ``wrap``. Returns
+        the pose selected, or None when there is nothing to step over."""
+        with self.lock:
+            if self.closed:
+                return None
+            layer, current = self._selected()
+            pose = None if layer is None else step_pose(self._sequence(layer), current, delta, wrap)
+        if layer is None or pose is None:
+            return None
+        self.select(layer, pose)
+        return pose
+
+    def set_pinned(self, pinned: bool) -> None:
+        """Pin (clicks in the scene keep the selection) or unpin."""
+        with self.lock:
+            self.pinned = bool(pinned)
+        self.selection.show_pinned(self.pinned)
+
+    def set_camera(self, name: str | None) -> None:
+        """Show the selected pose's image from camera ``name`` (None: the trajectory's default)."""
+        with self.lock:
+            self.camera_name = name
+            layer, pose = self._selected()
+        if layer is not None and pose is not None:
+            self.select(layer, pose)
+
+    def toggle_play(self) -> None:
+        """The Play/Pause button: replay from the selection, pinned, or pause."""
+        if self.player.playing:
+            self.player.pause()
+        elif not self.closed:
+            self.set_pinned(True)
+            self.player.play()
+        self.animate.show_playing(self.player.playing)
+
+    def _select_unless_pinned(self, layer: TrajectoryLayer, pose: int) -> None:
+        if not self.pinned:
+            self.select(layer, pose)
+
+    def _selected(self) -> tuple[TrajectoryLayer | None, int | None]:
+        """(layer, pose) of the selection, else (active layer, None)."""
+        for layer in self.layers:
+            if layer.selected is not None:
+                return layer, layer.selected
+        return self.active, None
+
+    def _sequence(self, layer: TrajectoryLayer) -> np.ndarray:
+        """(K,) the poses stepping goes over: the sampled ones, or every valid one."""
+        if self.animate.step_over == "all":
+            return np.flatnonzero(layer.loaded.trajectory.valid)
+        return layer.sampled
+
+    def _show_selection(self, layer: TrajectoryLayer, pose: int, markdown: str) -> None:
+        """Fill the Selection folder: cameras, the image of the chosen one, details, the mini-map."""
+        cameras = cameras_of(layer.loaded) if default_camera(layer.loaded) is not None else ()
+        camera = self.camera_name if self.camera_name in cameras else default_camera(layer.loaded)
+        self.selection.show_cameras(cameras, camera)
+        self.selection.show(markdown, camera_picture(layer, pose, camera, self.context.data_root))
+        t = layer.loaded.trajectory
+        if t.gps_lla is not None:
+            heading = None if t.headings_deg is None else float(t.headings_deg[pose])
+            self.selection.show_minimap((layer, "gps"), lambda: gps_track(layer), True, pose, heading)
+        else:
+            self.selection.show_minimap((layer, layer.offsets), lambda: scene_track(layer), False, pose,
+                                        scene_heading(layer, pose))
+
+    def _play_step(self) -> bool:
+        """One replay tick: the next pose (wrapping), the camera following when asked."""
+        pose = self.step(1, wrap=True)
+        if pose is None or self.closed:
+            return False
+        if self.animate.follow:
+            with self.lock:
+                layer, _ = self._selected()
+                marker = self.sizes[1] if self.sizes else 1.0
+                if layer is None:
+                    return True
+                heading = scene_heading(layer, pose, self._sequence(layer))
+                if heading is not None:
+                    self._heading = heading
+                eye, target = follow_camera(layer.positions[pose], self._heading, max(10.0 * marker, 5.0),
+                                            max(4.0 * marker, 2.0))
+            with self.client.atomic():
+                self.client.camera.up_direction = (0.0, 0.0, 1.0)
+                self.client.camera.position = tuple(eye)
+                self.client.camera.look_at = tuple(target)
+        return True
+
+    def _stop_threads(self) -> None:
+        self.player.close()
+        self.watcher.close()
+
+    # -- save and restore (session_state.py) --------------------------------------------------
+    def state(self) -> ViewerState:
+        """What this tab would save now."""
+        return session_state.state_of(self)
+
+    def restore(self, state: ViewerState) -> list[str]:
+        """Replace what this tab shows by ``state``; returns the problems met."""
+        return session_state.restore(self, state)
+
+    def save(self) -> ViewerState:
+        """The Save button: keep the state in this browser's local storage."""
+        return session_state.save(self)
+
+    def download_state(self) -> None:
+        session_state.download_state(self)
+
+    def import_state(self, content: bytes) -> None:
+        session_state.import_state(self, content)
+
+    def restore_saved(self) -> None:
+        session_state.restore_saved(self)
+
+    def layers_active_first(self) -> list[TrajectoryLayer]:
+        """The loaded layers, the active one (the one the folders edit) first."""
+        with self.lock:
+            return sorted(self.layers, key=lambda layer: layer is not self.active)
 
 
-def pose_picture(layer: TrajectoryLayer, pose: int, data_root: Path) -> np.ndarray | None:
-    """The pose's image (default camera; a placeholder naming a missing file) for the Selection
-    folder, or None when the trajectory has no images or the file cannot be read."""
-    if default_camera(layer.loaded) is None:
-        return None
-    try:
-        return pose_image(layer.loaded, pose, None, IMAGE_MAX_SIZE, data_root=data_root)
-    except OdovizError:
-        return None

@@ -19,8 +19,6 @@ from typing import Any
 import httpx
 import pytest
 
-from odoviz_server.demo import generate
-
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox",
                  "--disable-background-networking", "--disable-component-update", "--no-first-run",
@@ -55,10 +53,11 @@ def browser() -> Iterator[Any]:
 
 
 @pytest.fixture(scope="module")
-def viewer_url(tmp_path_factory: pytest.TempPathFactory, browser: Any) -> Iterator[str]:
-    """``http://127.0.0.1:<port>/viewer/`` of a real server on the demo (with images)."""
+def viewer_url(tmp_path_factory: pytest.TempPathFactory, browser: Any, demo_root: Path) -> Iterator[str]:
+    """``http://127.0.0.1:<port>/viewer/`` of a real server on the demo (with images), one per module
+    (the demo itself is generated once per session)."""
     state = tmp_path_factory.mktemp("viewer-state")
-    demo = generate(state / "demo", images=True)
+    demo = demo_root
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = int(s.getsockname()[1])

@@ -34,7 +34,7 @@ def test_load_through_the_file_browser_draws_red_to_orange(open_viewer: Any) -> 
     page.get_by_text(f"/{RUN}/gps").wait_for()
     choose(page, "File", "ins.csv")
     page.wait_for_function("() => [...document.querySelectorAll('input')].some(i => i.value.endsWith('gps/ins.csv'))")
-    page.get_by_role("button", name="Load").click()
+    page.get_by_role("button", name="Load", exact=True).click()
     page.get_by_text(re.compile(r"^Drew 5596 poses")).wait_for()
     rgb = wait_for_pixels(page, lambda im: red_orange(im).sum() > MIN_PIXELS)
     r, g = rgb[..., 0].astype(int), rgb[..., 1].astype(int)

@@ -40,7 +40,7 @@ def load(page: Any, path: str) -> None:
     box = field(page, "Path")
     box.fill(path)
     box.press("Enter")
-    page.get_by_role("button", name="Load").click()
+    page.get_by_role("button", name="Load", exact=True).click()
     page.get_by_text(re.compile(r"^Drew \d+ poses")).wait_for()
 
 
@@ -75,3 +75,41 @@ def wait_for_pixels(page: Any, predicate: Any, timeout_s: float = 15.0) -> np.nd
         if time.monotonic() > deadline:
             pytest.fail("the scene never showed what was expected")
         page.wait_for_timeout(250)
+
+
+def open_folder(page: Any, name: str) -> None:
+    """Expand the GUI folder titled ``name`` (the Offsets and Scene folders start closed)."""
+    page.get_by_text(name, exact=True).first.click()
+
+
+def set_vector(page: Any, label: str, index: int, value: float) -> None:
+    """Type ``value`` into component ``index`` (0 = x) of the vector input labelled ``label``."""
+    box = page.locator(f"xpath=//label[normalize-space()='{label}']"
+                       "/ancestor::div[.//input[not(@type='hidden')]][1]//input[not(@type='hidden')]").nth(index)
+    box.fill(f"{value:g}")
+    box.press("Enter")
+
+
+def shown_index(page: Any) -> int:
+    """The Index row of the Selection folder's table (the pose position)."""
+    cell = page.get_by_role("cell", name="Index", exact=True)
+    cell.wait_for()
+    text = cell.locator("xpath=following-sibling::td[1]").inner_text()
+    match = re.match(r"\s*(\d+)", text)
+    assert match, text
+    return int(match.group(1))
+
+
+def wait_index_above(page: Any, value: int, timeout_s: float = 15.0) -> int:
+    """Poll the shown Index until it exceeds ``value``; returns it."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            index = shown_index(page)
+        except AssertionError:
+            index = -1
+        if index > value:
+            return index
+        if time.monotonic() > deadline:
+            pytest.fail(f"the selected Index never went above {value}")
+        page.wait_for_timeout(100)
