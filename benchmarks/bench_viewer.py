@@ -52,7 +52,7 @@ def main(root: str, paths: list[str]) -> None:
                 field(page, "Path").fill(path)
                 field(page, "Path").press("Enter")
                 started = time.perf_counter()
-                page.get_by_role("button", name="Load").click()
+                page.get_by_role("button", name="Load", exact=True).click()
                 page.get_by_text("Drew ").wait_for()
                 gui = time.perf_counter() - started
                 while red_orange(scene_pixels(page)).sum() < 50:
