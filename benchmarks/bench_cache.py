@@ -12,9 +12,8 @@ Run: ``python benchmarks/bench_cache.py [--runs 15]``
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
+import sys
 import tempfile
 import time
 import types
@@ -30,6 +29,9 @@ from odoviz_server.parser import Progress, no_progress
 from odoviz_server.registry import Registry, build_registry
 from odoviz_server.store import TrajectoryStore
 from odoviz_server.trajectory import Trajectory
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_parse import machine  # noqa: E402
 
 INS_POSES = 118_763
 IMAGE_POSES = 35_514
@@ -96,17 +98,6 @@ def bench_case(registry: Registry, work: Path, file: Path, parser: str, runs: in
     return {"poses": len(loaded.trajectory), "parse_ms": parse_ms, "reopen_ms": reopen_ms, "detect_reopen_ms": detect_ms,
             "entry_mb": entry.stat().st_size / 1e6, "json_ms": json_ms, "json_mb": len(data) / 1e6}
 
-
-def machine() -> str:
-    model = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{os.cpu_count()} CPUs ({model}), Python {platform.python_version()}, numpy {np.__version__}"
 
 
 def main() -> None:

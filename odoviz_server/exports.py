@@ -31,7 +31,7 @@ from odoviz_server.errors import ConfError, NotFoundError, ParseError
 from odoviz_server.locations import ImagePathFn, Item, LocationClass, LocationClasses
 from odoviz_server.matching import Matches
 from odoviz_server.parser import Parser
-from odoviz_server.trajectory import Trajectory
+from odoviz_server.trajectory import Trajectory, check_positions
 
 #: Bump when the layout of a record changes; :func:`read_export` refuses other versions.
 FORMAT_VERSION = 1
@@ -138,7 +138,7 @@ def sampled_poses_record(traversal: Traversal, indices: np.ndarray, parameters: 
         parameters: the sampling settings used, e.g. ``{"every_m": 12.0, "every_deg": 15.0}``.
     """
     traj = traversal.trajectory
-    indices = _positions(indices, len(traj), "indices")
+    indices = check_positions(indices, len(traj), "exports: indices")
     cameras = traj.cameras
     parser = traversal.parser()
     poses = [_pose(traj, i) | {"images": {cam: export_path(parser.image_path(traj, i, cam), base)
@@ -183,8 +183,8 @@ def correspondences_record(reference: Traversal, targets: Sequence[Traversal], m
     """
     if len(matches) != len(targets):
         raise ConfError(f"exports: {len(matches)} Matches for {len(targets)} target traversals")
-    queries = _positions(matches[0].queries if matches else np.zeros(0, np.int64),
-                         len(reference.trajectory), "queries")
+    queries = check_positions(matches[0].queries if matches else np.zeros(0, np.int64),
+                              len(reference.trajectory), "exports: queries")
     if any(not np.array_equal(m.queries, queries) for m in matches):
         raise ConfError("exports: every target's Matches must have the same queries")
     traversals = [reference, *targets]
@@ -299,13 +299,3 @@ def jsonable(value: Any) -> Any:
         return value.as_posix()
     return value
 
-
-def _positions(indices: Any, n: int, name: str) -> np.ndarray:
-    """``indices`` as (K,) int64 positions in [0, n); ConfError otherwise."""
-    arr = np.asarray(indices)
-    if arr.ndim != 1 or (arr.size and arr.dtype.kind not in "iu"):
-        raise ConfError(f"exports: {name} must be a 1-D array of integer positions")
-    arr = arr.astype(np.int64)
-    if arr.size and (arr.min() < 0 or arr.max() >= n):
-        raise ConfError(f"exports: {name} must lie in [0, {n}), got {int(arr.min())}..{int(arr.max())}")
-    return arr

@@ -48,7 +48,7 @@ from odoviz_server.errors import ConfError
 from odoviz_server.geo import EARTH_RADIUS_M
 from odoviz_server.parser import Progress
 from odoviz_server.sampling import steps_of
-from odoviz_server.trajectory import Trajectory
+from odoviz_server.trajectory import Trajectory, check_positions
 
 #: Most (query, candidate) pairs processed at once: ~100 bytes each, small enough to stay in cache.
 PAIR_BUDGET = 1 << 17
@@ -195,16 +195,6 @@ def _uses_gps(reference: Trajectory, target: Trajectory) -> bool:
                         f"({_name(having, lacking)} has GPS, so distances are haversine)")
     return reference.has_gps
 
-
-def _check_queries(queries: Any, n: int) -> np.ndarray:
-    """``queries`` as a (Q,) int64 array of positions in [0, n); ConfError otherwise."""
-    q = np.asarray(queries)
-    if q.ndim != 1 or (q.size and q.dtype.kind not in "iu"):
-        raise ConfError(f"matching: queries must be a 1-D array of integer positions, got {q.dtype} {q.shape}")
-    q = q.astype(np.int64)
-    if q.size and (q.min() < 0 or q.max() >= n):
-        raise ConfError(f"matching: query positions must lie in [0, {n}), got {q.min()}..{q.max()}")
-    return q
 
 
 def _usable(t: Trajectory, gps: bool, ground_axes: tuple[int, int]) -> np.ndarray:
@@ -509,7 +499,7 @@ def match_traversals(reference: Trajectory, queries: np.ndarray, targets: Sequen
     """
     if not isinstance(params, MatchParams):
         raise ConfError(f"matching: params must be MatchParams, got {type(params).__name__}")
-    q = _check_queries(queries, len(reference))
+    q = check_positions(queries, len(reference), "matching: queries")
     beta_star = _beta_star(reference, q, params, ground_axes)
     out = []
     for n, target in enumerate(targets):

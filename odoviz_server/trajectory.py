@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from odoviz_server.errors import OdovizError
+from odoviz_server.errors import ConfError, OdovizError
 
 
 @dataclass(frozen=True)
@@ -138,6 +138,21 @@ class Trajectory:
     def replace(self, **changes: Any) -> Trajectory:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
+
+
+def check_positions(values: Any, n: int, what: str) -> np.ndarray:
+    """``values`` as (K,) int64 pose positions in [0, n) (0-based indices into a trajectory of n poses).
+
+    Raises:
+        ConfError naming ``what`` when they are not a 1-D array of integers in range.
+    """
+    arr = np.asarray(values)
+    if arr.ndim != 1 or (arr.size and arr.dtype.kind not in "iu"):
+        raise ConfError(f"{what} must be a 1-D array of integer pose positions, got {arr.dtype} {arr.shape}")
+    arr = arr.astype(np.int64)
+    if arr.size and (arr.min() < 0 or arr.max() >= n):
+        raise ConfError(f"{what} must lie in [0, {n}), got {int(arr.min())}..{int(arr.max())}")
+    return arr
 
 
 def _frozen(a: Any, dtype: Any, shape: tuple[int, ...], name: str) -> np.ndarray:

@@ -26,6 +26,7 @@ from odoviz_server.memo import Memo
 from odoviz_server.sampling import Steps, steps_of
 from odoviz_server.settings import Settings
 from odoviz_server.store import LoadedTrajectory, TrajectoryStore
+from odoviz_server.trajectory import check_positions
 
 router = APIRouter(prefix="/api", tags=["curation"])
 JSON: dict[int | str, dict[str, Any]] = {200: {"content": {"application/json": {}}}}
@@ -153,10 +154,7 @@ def query_positions(memo: Memo, reference: LoadedTrajectory,
         return kept.indices, kept.settings
     if body.queries == "all":
         return np.flatnonzero(reference.trajectory.valid), {"all": True}
-    positions = np.asarray(body.queries, np.int64)
-    if len(positions) and (positions.min() < 0 or positions.max() >= n):
-        raise ConfError(f"queries: pose positions must lie in 0..{n - 1}")
-    return positions, {"given": True}
+    return check_positions(body.queries, n, "queries"), {"given": True}
 
 
 def matches_json(target_id: str, m: Matches) -> dict[str, Any]:
