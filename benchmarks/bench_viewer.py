@@ -3,8 +3,10 @@ SwiftShader (software WebGL: a lower bound on what a GPU browser does).
 
     python benchmarks/bench_viewer.py DATA_ROOT RELATIVE_PATH [RELATIVE_PATH ...]
 
-Starts `odoviz serve` on DATA_ROOT, opens /viewer/ in a fresh tab per file, types the path, clicks
-Load and polls screenshots (every ~0.1 s, so figures are upper bounds) until red/orange pixels appear.
+Starts `odoviz serve` on DATA_ROOT, opens /viewer/ in a fresh tab per file, waits until the page has
+settled (a user takes seconds to pick a file; meanwhile the session's warm-up nodes get their shaders
+compiled), types the path, clicks Load and grabs JPEG screenshots of the scene area until red/orange
+pixels appear. A grab waits for the next frame, so the figure is when the points were first drawn.
 """
 
 from __future__ import annotations
@@ -20,10 +22,29 @@ from pathlib import Path
 import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "browser"))
-from viewer_ui import field, red_orange, scene_pixels  # noqa: E402
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+from viewer_ui import SCENE_BOX, field, red_orange  # noqa: E402
 
 ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox", "--disable-background-networking",
         "--disable-component-update", "--no-first-run", "--disable-sync"]
+
+
+def grab(page: object) -> np.ndarray:
+    """(H, W, 3) RGB of the scene area, as a quick JPEG screenshot."""
+    x0, y0, x1, y1 = SCENE_BOX
+    jpeg = page.screenshot(clip={"x": x0, "y": y0, "width": x1 - x0, "height": y1 - y0},  # type: ignore[attr-defined]
+                           type="jpeg", quality=40)
+    return cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+
+
+def settle(page: object, quick_s: float = 0.5, timeout_s: float = 30.0) -> None:
+    """Grab until two grabs in a row come back quickly: the renderer is idle."""
+    deadline, quick = time.perf_counter() + timeout_s, 0
+    while quick < 2 and time.perf_counter() < deadline:
+        started = time.perf_counter()
+        grab(page)
+        quick = quick + 1 if time.perf_counter() - started < quick_s else 0
 
 
 def main(root: str, paths: list[str]) -> None:
@@ -49,13 +70,14 @@ def main(root: str, paths: list[str]) -> None:
                 page.set_default_timeout(120_000)
                 page.goto(f"http://127.0.0.1:{port}/viewer/")
                 page.get_by_text("Loaded: none").wait_for()
+                settle(page)
                 field(page, "Path").fill(path)
                 field(page, "Path").press("Enter")
                 started = time.perf_counter()
                 page.get_by_role("button", name="Load", exact=True).click()
                 page.get_by_text("Drew ").wait_for()
                 gui = time.perf_counter() - started
-                while red_orange(scene_pixels(page)).sum() < 50:
+                while red_orange(grab(page)).sum() < 50:
                     if time.perf_counter() - started > 120:
                         raise SystemExit(f"{path}: never drawn")
                 shown = time.perf_counter() - started

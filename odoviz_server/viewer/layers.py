@@ -73,6 +73,21 @@ class View:
     rate: float = 0.5
 
 
+def warm_up(scene: SceneApi) -> list[Any]:
+    """Draw one tiny point and one tiny marker, of the kinds a trajectory uses, before anything is
+    loaded: the browser compiles their shaders now (seconds under software GL), not after the first
+    Load click. The caller removes them once a trajectory is drawn."""
+    at = np.zeros((1, 3), np.float32)
+    return [
+        scene.add_point_cloud("/warm_up/poses", points=at, colors=(255, 255, 255), point_size=1e-4,
+                              point_shape="circle", precision="float32"),
+        scene.add_batched_meshes_simple("/warm_up/markers", BOX_VERTICES * 1e-4, BOX_FACES,
+                                        batched_wxyzs=np.array([[1.0, 0, 0, 0]]), batched_positions=at,
+                                        batched_colors=np.array([[255, 255, 255]], np.uint8), lod="off",
+                                        cast_shadow=False, receive_shadow=False),
+    ]
+
+
 class TrajectoryLayer:
     """One trajectory in one client's scene.
 

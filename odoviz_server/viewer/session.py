@@ -27,7 +27,7 @@ from odoviz_server.store import TrajectoryStore
 from odoviz_server.viewer import session_state
 from odoviz_server.viewer.curation_panel import CurationPanel
 from odoviz_server.viewer.geometry import ViewOffsets, follow_camera
-from odoviz_server.viewer.layers import TrajectoryLayer, View, sizes_for
+from odoviz_server.viewer.layers import TrajectoryLayer, View, sizes_for, warm_up
 from odoviz_server.viewer.offsets_panel import OffsetsPanel
 from odoviz_server.viewer.panels import DataPanel, SamplingPanel, SelectionPanel, TimePanel
 from odoviz_server.viewer.picking import (
@@ -93,6 +93,7 @@ class Session:
         self.curation = CurationPanel(gui, client.scene, self.layers_active_first, client.send_file_download,
                                       context.data_root)
         client.scene.on_click()(self._scene_click)
+        self._warm_up = warm_up(client.scene)
         self.pinned = False
         self.camera_name: str | None = None
         self._heading = 0.0
@@ -131,6 +132,9 @@ class Session:
                 low, high = layer.extent_m()
                 self.sizes = sizes_for(float(np.max(high - low)))
             layer.draw(*self.sizes)
+            for handle in self._warm_up:
+                handle.remove()
+            self._warm_up = []
             self.layers.append(layer)
             self._activate(layer)
             if first:
