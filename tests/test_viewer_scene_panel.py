@@ -135,3 +135,13 @@ def test_nvm_point_cloud_viridis_by_depth(session: Session) -> None:
     np.testing.assert_allclose(layer._depth_cloud.points[:, :2], moved, atol=1e-3)
     panel.cloud.value = False
     assert not layer._depth_cloud.visible
+
+
+def test_shader_warm_up_nodes_until_the_first_load(session: Session) -> None:
+    """A tiny point cloud and marker are drawn at connect (their shaders compile while the user
+    browses) and removed when the first trajectory is drawn."""
+    kinds = sorted(type(h).__name__ for h in session._warm_up)
+    assert kinds == ["BatchedMeshHandle", "PointCloudHandle"]
+    handles = list(session._warm_up)
+    assert session.load(INS) is not None
+    assert session._warm_up == [] and all(h._impl.removed for h in handles)
