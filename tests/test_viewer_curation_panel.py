@@ -91,8 +91,12 @@ def test_match_draws_one_line_per_match_and_exports(layers: list[TrajectoryLayer
     assert pairs["kind"] == "correspondences" and pairs["provenance"]["traversals"][0]["source"] == DAY
     samples = orjson.loads(panel.export_samples() or b"")
     assert samples["count"] == len(reference.sampled)
+    classes = orjson.loads(panel.export_location_classes() or b"")
+    assert classes["kind"] == "location_classes" and classes["n_classes"] > 0
+    assert "Location classes:" in panel.status.content
     assert [n for n, _ in downloads] == [f"correspondences_{reference.loaded.id}.json",
-                                         f"sampled_poses_{reference.loaded.id}.json"]
+                                         f"sampled_poses_{reference.loaded.id}.json",
+                                         f"location_classes_{reference.loaded.id}.json"]
 
 
 def test_without_a_second_trajectory_nothing_is_drawn(layers: list[TrajectoryLayer], shared_data: Path) -> None:
@@ -100,7 +104,7 @@ def test_without_a_second_trajectory_nothing_is_drawn(layers: list[TrajectoryLay
     panel = CurationPanel(gui, scene, lambda: layers[:1], lambda *_: None, shared_data)
     panel.refresh_targets()
     assert panel.target.options == (NONE,) and panel.match() is None
-    assert panel.export_correspondences() is None
+    assert panel.export_correspondences() is None and panel.export_location_classes() is None
     assert not [c for c in scene.calls if c[0] == "add_line_segments"]
 
 

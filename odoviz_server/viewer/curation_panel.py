@@ -1,5 +1,6 @@
 """The viewer's **Curation** folder: match the active trajectory's sampled poses in another loaded
-traversal (Eq. 3.1), show the matched poses and match lines, and download the curation exports.
+traversal (Eq. 3.1), show the matched poses and match lines, and download the curation exports
+(sampled poses, correspondences, location classes).
 
 The maths are the pipelines of ``odoviz_server/curation.py`` (as the API and CLI use them); this
 module only turns their results into scene nodes and files for the browser.
@@ -64,9 +65,11 @@ class CurationPanel:
             self.status = gui.add_markdown("Matched: —")
             self.samples = gui.add_button("Download samples")
             self.pairs = gui.add_button("Download correspondences")
+            self.classes = gui.add_button("Download location classes")
         self.button.on_click(lambda _: self.match())
         self.samples.on_click(lambda _: self.export_samples())
         self.pairs.on_click(lambda _: self.export_correspondences())
+        self.classes.on_click(lambda _: self.export_location_classes())
 
     def refresh_targets(self) -> None:
         """Offer every loaded trajectory but the active one as a target."""
@@ -133,6 +136,25 @@ class CurationPanel:
                                                  MatchParams(), None, self.data_root)
         data = dumps(record)
         self.download(f"correspondences_{reference.loaded.id}.json", data)
+        return data
+
+    def export_location_classes(self) -> bytes | None:
+        """Send the location classes (METHODS.md §4, default d_loc, θ_loc, g₊, g₋) of the active
+        trajectory, densely matched in the chosen target, as a JSON download."""
+        pair = self._pair()
+        if pair is None:
+            self.status.content = "Location classes: load a second traversal and choose it in *Match against*."
+            return None
+        reference, target = pair
+        try:
+            result = curation.locations(_traversal(reference), [_traversal(target)], base=self.data_root)
+        except OdovizError as e:
+            self.status.content = f"Location classes: none — {e.message}"
+            return None
+        data = dumps(result.record)
+        self.download(f"location_classes_{reference.loaded.id}.json", data)
+        self.status.content = (f"Location classes: {result.classes.n_locations} locations in "
+                               f"{len(result.classes)} classes")
         return data
 
     def _pair(self) -> tuple[TrajectoryLayer, TrajectoryLayer] | None:
