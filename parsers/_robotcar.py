@@ -45,6 +45,8 @@ DEFAULT_OFFSETS = Offsets()
 #: METHODS.md §2: the original tool's RobotCar defaults.
 DEFAULT_SAMPLING = SamplingDefaults(every_m=12.0, every_deg=15.0)
 POSES_AT = ("auto", "images", "records")
+#: Conf of the parsers whose poses are INS/GPS records or interpolated at a camera's images.
+RECORDS_CONF: dict[str, Any] = {"camera": "stereo_centre", "poses_at": "auto", "origin_lla": None}
 NED_BODY = ("orientations: vehicle body (x forward, y right, z down) to local NED, "
             "R = Rz(yaw)·Ry(pitch)·Rx(roll) of the file's roll, pitch, yaw")
 _DIGITS = re.compile(r"^\d+$")

@@ -13,7 +13,7 @@ from odoviz_server.parser import Progress, no_progress
 from odoviz_server.registry import Registry
 from odoviz_server.trajectory import Trajectory
 
-from ._robotcar import Records, RobotCarParser, build_trajectory, read_table
+from ._robotcar import RECORDS_CONF, Records, RobotCarParser, build_trajectory, read_table
 
 COLUMNS = ("timestamp", "num_satellites", "latitude", "longitude", "altitude", "latitude_sigma",
            "longitude_sigma", "altitude_sigma", "northing", "easting", "down", "utm_zone")
@@ -52,7 +52,7 @@ class RobotCarGpsParser(RobotCarParser):
                    "else the 5 Hz fixes; heading = course over ground")
     file_patterns = ("gps.csv",)
     header = COLUMNS
-    default_conf = {"camera": "stereo_centre", "poses_at": "auto", "origin_lla": None}
+    default_conf = RECORDS_CONF
 
     def load(self, path: Path, conf: Mapping[str, Any], progress: Progress = no_progress) -> Trajectory:
         conf = self.resolve_conf(conf)

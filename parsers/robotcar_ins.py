@@ -13,7 +13,7 @@ from odoviz_server.parser import Progress, no_progress
 from odoviz_server.registry import Registry
 from odoviz_server.trajectory import Trajectory
 
-from ._robotcar import NED_BODY, Records, RobotCarParser, build_trajectory, read_table
+from ._robotcar import NED_BODY, RECORDS_CONF, Records, RobotCarParser, build_trajectory, read_table
 
 COLUMNS = ("timestamp", "ins_status", "latitude", "longitude", "altitude", "northing", "easting", "down",
            "utm_zone", "velocity_north", "velocity_east", "velocity_down", "roll", "pitch", "yaw")
@@ -28,7 +28,7 @@ class RobotCarInsParser(RobotCarParser):
                    "(stereo.timestamps or the image folder), else the 50 Hz INS records")
     file_patterns = ("ins.csv",)
     header = COLUMNS
-    default_conf = {"camera": "stereo_centre", "poses_at": "auto", "origin_lla": None}
+    default_conf = RECORDS_CONF
 
     def load(self, path: Path, conf: Mapping[str, Any], progress: Progress = no_progress) -> Trajectory:
         conf = self.resolve_conf(conf)
