@@ -18,6 +18,10 @@ from odoviz_server.errors import ConfError
 
 DEFAULT_HOST = "127.0.0.1"  # never 0.0.0.0 by default: exposing the data is an explicit choice
 DEFAULT_PORT = 8000
+#: Map tiles under the viewer's mini-map (OpenStreetMap's standard tiles; their usage policy asks for
+#: an identifying User-Agent, caching and the attribution, all of which the viewer does).
+OSM_TILES = "https://tile.openstreetmap.org/{z}/{x}/{y}.png"
+OSM_ATTRIBUTION = "(c) OpenStreetMap contributors"
 
 
 def default_state_dir(environ: Mapping[str, str] | None = None) -> Path:
@@ -36,6 +40,9 @@ class Settings(BaseModel):
         plugin_dirs: extra folders whose ``*.py`` files are loaded as plugins.
         host / port: where ``odoviz serve`` listens (loopback by default).
         memory_trajectories: how many loaded trajectories the in-memory LRU keeps.
+        tile_url: XYZ tile URL template for the mini-map (``{z}/{x}/{y}``; http(s):// or file://),
+            None for no tiles (the bare track only).
+        tile_attribution: text drawn in the mini-map's corner over the tiles, or None.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -46,6 +53,8 @@ class Settings(BaseModel):
     host: str = DEFAULT_HOST
     port: int = Field(default=DEFAULT_PORT, ge=1, le=65535)
     memory_trajectories: int = Field(default=8, ge=1)
+    tile_url: str | None = OSM_TILES
+    tile_attribution: str | None = OSM_ATTRIBUTION
 
     @field_validator("data_root", "state_dir")
     @classmethod
@@ -60,8 +69,8 @@ class Settings(BaseModel):
 
 def settings_from_env(environ: Mapping[str, str] | None = None, **overrides: Any) -> Settings:
     """Settings from ``ODOVIZ_DATA`` (default: the current folder), ``ODOVIZ_STATE_DIR``,
-    ``ODOVIZ_PLUGINS_DIR`` (folders separated by ``os.pathsep``), ``ODOVIZ_HOST`` and ``ODOVIZ_PORT``;
-    keyword ``overrides`` (e.g. the CLI's flags) win over the environment.
+    ``ODOVIZ_PLUGINS_DIR`` (folders separated by ``os.pathsep``), ``ODOVIZ_HOST``, ``ODOVIZ_PORT``,
+    ``ODOVIZ_TILES`` (a tile URL template, or ``off``) and ``ODOVIZ_TILES_ATTRIBUTION``; keyword ``overrides`` (e.g. the CLI's flags) win over the environment.
 
     Raises:
         ConfError: for a malformed value, naming the variable.
@@ -74,11 +83,18 @@ def settings_from_env(environ: Mapping[str, str] | None = None, **overrides: Any
         "host": env.get("ODOVIZ_HOST") or DEFAULT_HOST,
         "port": env.get("ODOVIZ_PORT") or DEFAULT_PORT,
     }
+    tiles = env.get("ODOVIZ_TILES")
+    if tiles is not None:
+        values["tile_url"] = None if tiles.strip().lower() in ("", "off", "none") else tiles.strip()
+        values["tile_attribution"] = env.get("ODOVIZ_TILES_ATTRIBUTION") or None
+    elif "ODOVIZ_TILES_ATTRIBUTION" in env:
+        values["tile_attribution"] = env["ODOVIZ_TILES_ATTRIBUTION"] or None
     values.update(overrides)
     try:
         return Settings(**values)
     except ValidationError as e:
         names = {"data_root": "ODOVIZ_DATA", "state_dir": "ODOVIZ_STATE_DIR", "plugin_dirs": "ODOVIZ_PLUGINS_DIR",
-                 "host": "ODOVIZ_HOST", "port": "ODOVIZ_PORT"}
+                 "host": "ODOVIZ_HOST", "port": "ODOVIZ_PORT", "tile_url": "ODOVIZ_TILES",
+                 "tile_attribution": "ODOVIZ_TILES_ATTRIBUTION"}
         problems = "; ".join(f"{names.get(str(err['loc'][0]), err['loc'][0])}: {err['msg']}" for err in e.errors())
         raise ConfError(f"invalid settings: {problems}") from None

@@ -32,7 +32,7 @@ class Fake:
     def __init__(self) -> None:
         self.calls: list[tuple[str, dict[str, Any]]] = []
 
-    def add_folder(self, label: str) -> Any:
+    def add_folder(self, label: str, **kwargs: Any) -> Any:
         return contextlib.nullcontext()
 
     def __getattr__(self, name: str) -> Any:
@@ -121,3 +121,40 @@ def test_lines_follow_time_on_z(layers: list[TrajectoryLayer], shared_data: Path
     first = int(np.flatnonzero(found.matched)[0])
     assert kwargs["points"][0][1][2] == pytest.approx(layers[1].positions[found.matches[first]][2])
     assert ("remove", {}) in scene.calls  # the old lines went first
+
+
+def test_match_settings_change_the_match_and_the_export(layers: list[TrajectoryLayer], shared_data: Path) -> None:
+    panel = CurationPanel(Fake(), Fake(), lambda: layers, lambda *_: None, shared_data)
+    panel.refresh_targets()
+    assert panel.params() == MatchParams()
+    loose = panel.match()
+    panel.settings["tau_loss"].value = 1.0
+    panel.settings["radius_m"].value = 5.0
+    strict = panel.match()
+    assert loose is not None and strict is not None
+    assert 0 < strict.matched.sum() < loose.matched.sum()
+    reference, target = layers
+    (direct,) = curation.match(Traversal.of(reference.loaded), reference.sampled, [Traversal.of(target.loaded)],
+                               MatchParams(tau_loss=1.0, radius_m=5.0))
+    assert strict.matches.tolist() == direct.matches.tolist()
+    pairs = orjson.loads(panel.export_correspondences() or b"")
+    used = pairs["provenance"]["parameters"]["matching"]
+    assert used["tau_loss"] == 1.0 and used["radius_m"] == 5.0
+
+
+def test_match_settings_read_infinity_and_reject_bad_values(layers: list[TrajectoryLayer], shared_data: Path) -> None:
+    panel = CurationPanel(Fake(), Fake(), lambda: layers, lambda *_: None, shared_data)
+    panel.refresh_targets()
+    panel.settings["tau_loss"].value = 1e9
+    assert panel.params().tau_loss == float("inf")
+    panel.settings["radius_m"].value = 0.0
+    assert panel.match() is None and "radius_m" in panel.status.content
+
+
+def test_clear_forgets_the_match_and_its_lines(layers: list[TrajectoryLayer], shared_data: Path) -> None:
+    scene = Fake()
+    panel = CurationPanel(Fake(), scene, lambda: layers, lambda *_: None, shared_data)
+    panel.refresh_targets()
+    assert panel.match() is not None
+    panel.clear()
+    assert panel.result is None and panel.status.content == "Matched: —" and ("remove", {}) in scene.calls

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from fastapi import FastAPI
 
+from odoviz_server.tiles import TileSource
 from odoviz_server.viewer.hub import ViewerHub
 from odoviz_server.viewer.proxy import add_viewer_routes
 from odoviz_server.viewer.session import ViewerContext
@@ -20,8 +21,10 @@ def mount_viewer(app: FastAPI) -> ViewerHub:
     """Serve the viewer from ``app`` (which must come from ``create_app``: it reads ``app.state``);
     returns the hub, also kept as ``app.state.viewer``."""
     state = app.state
-    context = ViewerContext(store=state.store, registry=state.registry, data_root=state.settings.data_root,
-                            memo=state.memo)
+    settings = state.settings
+    tiles = None if settings.tile_url is None else TileSource(settings.tile_url, settings.state_dir / "tiles")
+    context = ViewerContext(store=state.store, registry=state.registry, data_root=settings.data_root,
+                            memo=state.memo, tiles=tiles, tile_attribution=settings.tile_attribution)
     hub = ViewerHub(context)
     state.viewer = hub
     add_viewer_routes(app, hub)

@@ -1,6 +1,7 @@
 """The viewer's **Curation** folder: match the active trajectory's sampled poses in another loaded
-traversal (Eq. 3.1), show the matched poses and match lines, and download the curation exports
-(sampled poses, correspondences, location classes).
+traversal (Eq. 3.1) with the parameters of its "Match settings" sub-folder, show the matched poses
+and match lines, and download the curation exports (sampled poses, correspondences, location
+classes).
 
 The maths are the pipelines of ``odoviz_server/curation.py`` (as the API and CLI use them); this
 module only turns their results into scene nodes and files for the browser.
@@ -24,6 +25,17 @@ NONE = "(none)"
 #: Colours of the match lines and of the matched poses of the target (blue, as the selection).
 LINE_RGB = (40, 110, 255)
 MATCHED_RGB = (40, 110, 255)
+#: The "Match settings" numbers: MatchParams field -> (label, hint). ∞ is typed as a large number
+#: (viser numbers are finite): τ values at or above INFINITE_AT mean ∞.
+SETTINGS = {
+    "alpha": ("α (per m)", "weight of the position difference Δd"),
+    "beta": ("β", "weight of the heading difference Δθ/180°"),
+    "tau_loss": ("τ loss", f"keep a match only if its loss is at most this; ≥ {1e9:g} = ∞"),
+    "radius_m": ("Radius m", "candidates farther than this are not considered"),
+    "tau_beta_d_m": ("τ βd m", "heading change is accumulated over the next this many metres"),
+    "tau_beta_theta_deg": ("τ βθ deg", f"above this accumulated turn β is relaxed; ≥ {1e9:g} = ∞"),
+}
+INFINITE_AT = 1e9
 #: Most match lines drawn (lines cost ~10x points in the browser, VISER.md §7).
 MAX_LINES = 10_000
 
@@ -56,11 +68,16 @@ class CurationPanel:
     def __init__(self, gui: Any, scene: Any, layers: Callable[[], Sequence[TrajectoryLayer]],
                  download: Callable[[str, bytes], None], data_root: Path) -> None:
         self.scene, self.layers, self.download, self.data_root = scene, layers, download, data_root
-        self.result: tuple[TrajectoryLayer, TrajectoryLayer, Matches] | None = None
+        self.result: tuple[TrajectoryLayer, TrajectoryLayer, Matches, MatchParams] | None = None
         self._lines: Any = None
         self._matched: Any = None
         with gui.add_folder("Curation"):
             self.target = gui.add_dropdown("Match against", options=(NONE,), initial_value=NONE)
+            with gui.add_folder("Match settings", expand_by_default=False):
+                defaults = MatchParams()
+                self.settings = {name: gui.add_number(label, initial_value=getattr(defaults, name), min=0.0,
+                                                      step=0.1, hint=hint)
+                                 for name, (label, hint) in SETTINGS.items()}
             self.button = gui.add_button("Match")
             self.status = gui.add_markdown("Matched: —")
             self.samples = gui.add_button("Download samples")
@@ -78,6 +95,24 @@ class CurationPanel:
         if self.target.value not in options:
             self.target.value = options[0]
 
+    def params(self) -> MatchParams:
+        """The "Match settings" as :class:`MatchParams` (numbers ≥ ``INFINITE_AT`` read as ∞).
+
+        Raises:
+            ConfError: a value out of range (e.g. a radius of 0).
+        """
+        values = {name: float(handle.value) for name, handle in self.settings.items()}
+        for name in ("tau_loss", "tau_beta_d_m", "tau_beta_theta_deg"):
+            if values[name] >= INFINITE_AT:
+                values[name] = float("inf")
+        return MatchParams.from_dict(values)
+
+    def clear(self) -> None:
+        """Forget the last match and remove its lines (e.g. one of its trajectories was removed)."""
+        self.result = None
+        self._remove()
+        self.status.content = "Matched: —"
+
     def match(self) -> Matches | None:
         """Match the active trajectory's sampled poses in the chosen target and draw the result."""
         pair = self._pair()
@@ -86,11 +121,12 @@ class CurationPanel:
             return None
         reference, target = pair
         try:
-            (found,) = curation.match(_traversal(reference), reference.sampled, [_traversal(target)], MatchParams())
+            params = self.params()
+            (found,) = curation.match(_traversal(reference), reference.sampled, [_traversal(target)], params)
         except OdovizError as e:
             self.status.content = f"Matched: none — {e.message}"
             return None
-        self.result = (reference, target, found)
+        self.result = (reference, target, found, params)
         self.redraw()
         median = np.nanmedian(found.delta_m) if found.matched.any() else float("nan")
         self.status.content = (f"Matched: {int(found.matched.sum())} of {len(found.queries)} sampled poses "
@@ -102,7 +138,7 @@ class CurationPanel:
         self._remove()
         if self.result is None:
             return
-        reference, target, found = self.result
+        reference, target, found, _ = self.result
         segments = match_segments(reference.positions, found.queries, target.positions, found.matches)
         if len(segments) == 0:
             return
@@ -130,10 +166,10 @@ class CurationPanel:
             self.match()
         if self.result is None:
             return None
-        reference, target, found = self.result
+        reference, target, found, params = self.result
         sampling = {"every_m": reference.every_m, "every_deg": reference.every_deg}
         record = curation.correspondences_export(_traversal(reference), [_traversal(target)], [found], sampling,
-                                                 MatchParams(), None, self.data_root)
+                                                 params, None, self.data_root)
         data = dumps(record)
         self.download(f"correspondences_{reference.loaded.id}.json", data)
         return data

@@ -1,20 +1,25 @@
 """The image panel's small map (METHODS.md §5): the whole track drawn with OpenCV, north up, equal
 scale on both axes, the selected pose as a marker with a heading tick.
 
-No map tiles: the server may run without network access, so the map is the bare track on a plain
-background. Drawing tiles underneath (from a local XYZ/MBTiles folder or a tile server) is left for
-later; :class:`MinimapTransform` is the projection such tiles would have to share.
+Map tiles when reachable: for a lon/lat track and a :class:`~odoviz_server.tiles.TileSource`, the
+tiles are fetched in a background thread while the bare track is shown; when they are all there
+the track is redrawn on them in Web Mercator and ``on_ready`` is called (the panel then shows the
+current pose again). Without a source, without network, or for a metric track (KITTI, NVM), the
+map stays the bare track on a plain background.
 """
 
 from __future__ import annotations
 
 import math
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from odoviz_server.errors import ConfError
+from odoviz_server.tiles import MercatorTransform, TileSource, tile_map
 
 BACKGROUND_RGB = (245, 245, 240)
 TRACK_RGB = (40, 90, 200)
@@ -87,25 +92,59 @@ def minimap_transform(xy: np.ndarray, size: tuple[int, int] = (256, 256), margin
 class Minimap:
     """A track drawn once, marked many times: ``Minimap(xy).render(selected)`` costs a copy of the
     image and a marker (~0.1 ms), where drawing a 1M-pose track takes ~0.1 s. Arguments as
-    :func:`render_minimap`."""
+    :func:`render_minimap`, plus:
+
+    Args:
+        tiles: with ``lonlat``, fetch map tiles from here (in a thread) and draw the track on them.
+        attribution: text for the tiles' corner (e.g. OpenStreetMap's), or None.
+        on_ready: called (from the fetching thread) once the tiled map replaced the bare one.
+    """
 
     def __init__(self, xy: np.ndarray, size: tuple[int, int] = (256, 256), margin: int = 8,
-                 lonlat: bool = False) -> None:
+                 lonlat: bool = False, tiles: TileSource | None = None, attribution: str | None = None,
+                 on_ready: Callable[[], object] | None = None) -> None:
         pts = _checked(xy, size, margin)
-        self.transform = minimap_transform(pts, size, margin, lonlat)
-        self.pixels = self.transform.to_pixels(pts)
-        self.track = np.full((size[1], size[0], 3), BACKGROUND_RGB, np.uint8)
-        _draw_track(self.track, self.pixels)
-        self.track.flags.writeable = False
+        self.transform: MinimapTransform | MercatorTransform = minimap_transform(pts, size, margin, lonlat)
+        track = np.full((size[1], size[0], 3), BACKGROUND_RGB, np.uint8)
+        self._drawn = _drawn_on(track, self.transform.to_pixels(pts))
+        self.tiled = threading.Event()
+        if tiles is not None and lonlat:
+            threading.Thread(target=self._fetch_tiles, args=(tiles, pts, size, margin, attribution, on_ready),
+                             name="odoviz-minimap-tiles", daemon=True).start()
+
+    @property
+    def pixels(self) -> np.ndarray:
+        """(N, 2) pixel (col, row) of every pose on the current map."""
+        return self._drawn[1]
+
+    @property
+    def track(self) -> np.ndarray:
+        """(height, width, 3) uint8 RGB: the current map with the track, read-only."""
+        return self._drawn[0]
 
     def render(self, selected: int | None, heading_deg: float | None = None) -> np.ndarray:
         """(height, width, 3) uint8 RGB: the track with pose ``selected`` marked (see :func:`render_minimap`)."""
-        if selected is not None and not 0 <= selected < len(self.pixels):
-            raise ConfError(f"minimap: selected {selected} out of range for {len(self.pixels)} poses")
-        image = self.track.copy()
-        if selected is not None and np.isfinite(self.pixels[selected]).all():
-            _draw_marker(image, self.pixels[selected], heading_deg)
+        track, pixels = self._drawn  # one read: the tile thread swaps both together
+        if selected is not None and not 0 <= selected < len(pixels):
+            raise ConfError(f"minimap: selected {selected} out of range for {len(pixels)} poses")
+        image = track.copy()
+        if selected is not None and np.isfinite(pixels[selected]).all():
+            _draw_marker(image, pixels[selected], heading_deg)
         return image
+
+    def _fetch_tiles(self, tiles: TileSource, lonlat: np.ndarray, size: tuple[int, int], margin: int,
+                     attribution: str | None, on_ready: Callable[[], object] | None) -> None:
+        found = tile_map(tiles, lonlat, size, margin)
+        if found is None:
+            return  # unreachable or incomplete: the bare track stays
+        background, transform = found
+        if attribution:
+            _draw_attribution(background, attribution)
+        self.transform = transform
+        self._drawn = _drawn_on(background, transform.to_pixels(lonlat))
+        self.tiled.set()
+        if on_ready is not None:
+            on_ready()
 
 
 def render_minimap(xy: np.ndarray, selected: int | None, size: tuple[int, int] = (256, 256), margin: int = 8,
@@ -126,6 +165,23 @@ def render_minimap(xy: np.ndarray, selected: int | None, size: tuple[int, int] =
         ConfError: wrong shape, a size too small for the margin, or ``selected`` out of range.
     """
     return Minimap(xy, size, margin, lonlat).render(selected, heading_deg)
+
+
+def _drawn_on(background: np.ndarray, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(read-only image with the track drawn on ``background``, ``pixels``)."""
+    _draw_track(background, pixels)
+    background.flags.writeable = False
+    return background, pixels
+
+
+def _draw_attribution(image: np.ndarray, text: str) -> None:
+    """``text`` small in the bottom-right corner on a light band (tile providers ask for it)."""
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.3
+    (w, h), base = cv2.getTextSize(text, font, scale, 1)
+    rows, cols = image.shape[:2]
+    band = image[rows - h - base - 3:, max(cols - w - 4, 0):]
+    band[:] = (0.35 * band + 0.65 * 255).astype(np.uint8)
+    cv2.putText(image, text, (max(cols - w - 2, 0), rows - base - 1), font, scale, (60, 60, 60), 1, cv2.LINE_AA)
 
 
 def _fixed(p: np.ndarray) -> np.ndarray:

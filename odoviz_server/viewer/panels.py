@@ -2,7 +2,7 @@
 
 Labels are a contract (tests, docs/viewer.md): folder "Data" (markdown of the current folder,
 dropdowns "Folder", "File", text "Path", dropdown "Parser", button "Load", markdown of what is
-loaded), folder "Time on z" (dropdown "Mode", slider "Rate"), folder "Sampling" (dropdown
+loaded, dropdown "Loaded" and button "Remove"), folder "Time on z" (dropdown "Mode", slider "Rate"), folder "Sampling" (dropdown
 "Trajectory", sliders "Every m", "Every deg", markdown "Sampled: N of M poses"), folder "Selection"
 (dropdown "Camera", checkbox "Pin", buttons "Previous", "Next", markdown table, images "Image" and
 "Mini-map"). Panels hold widgets only; what a change means is the session's business,
@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from odoviz_server.errors import OdovizError
+from odoviz_server.tiles import TileSource
 from odoviz_server.viewer.browse import HERE, list_folder, navigate
 from odoviz_server.viewer.minimap import Minimap
 
@@ -42,10 +43,11 @@ class DataPanel:
         root: the data root.
         parsers: registered parser names ("auto" is added first).
         on_load: called with (path relative to the root, parser name or None) when Load is pressed.
+        on_remove: called with the label chosen in "Loaded" when Remove is pressed.
     """
 
     def __init__(self, gui: Any, root: Path, parsers: Sequence[str],
-                 on_load: Callable[[str, str | None], object]) -> None:
+                 on_load: Callable[[str, str | None], object], on_remove: Callable[[str], object]) -> None:
         self.root, self.on_load = root, on_load
         self._lock = threading.RLock()
         self.listing = list_folder(root, "")
@@ -59,15 +61,26 @@ class DataPanel:
             self.parser = gui.add_dropdown("Parser", ("auto", *parsers), initial_value="auto")
             self.load_button = gui.add_button("Load", icon=None)
             self.status = gui.add_markdown("Loaded: none")
+            self.loaded = gui.add_dropdown("Loaded", (NONE_LOADED,), disabled=True,
+                                           hint="a loaded trajectory, to remove from the scene")
+            self.remove_button = gui.add_button("Remove", disabled=True)
         self.folder.on_update(lambda _: self._open_folder())
         self.file.on_update(lambda _: self._pick_file())
         self.load_button.on_click(lambda _: self._load())
+        self.remove_button.on_click(lambda _: None if self.loaded.value == NONE_LOADED
+                                    else on_remove(str(self.loaded.value)))
 
     def show_loaded(self, labels: Sequence[str], message: str = "") -> None:
         """Show what is loaded (and a status line, e.g. an error) under the Load button."""
         listed = "\n".join(f"- {label}" for label in labels) if labels else "none"
         head = f"{message}\n\n" if message else ""
         self.status.content = f"{head}Loaded: {listed}" if not labels else f"{head}Loaded:\n\n{listed}"
+        options = tuple(labels) or (NONE_LOADED,)
+        if tuple(self.loaded.options) != options:
+            self.loaded.options = options
+        if self.loaded.value not in options:
+            self.loaded.value = options[-1]
+        self.loaded.disabled = self.remove_button.disabled = not labels
 
     def _open_folder(self) -> None:
         choice = self.folder.value
@@ -173,14 +186,17 @@ class SamplingPanel:
 class SelectionPanel:
     """Folder "Selection": dropdown "Camera" (the selected trajectory's cameras), checkbox "Pin",
     buttons "Previous" / "Next", the selected pose's details, its image and the "Mini-map" (the
-    trajectory's ground track, north up, the pose marked with its heading; bare track, no tiles).
+    trajectory's ground track, north up, the pose marked with its heading; on map tiles from
+    ``tiles`` when they can be fetched and the track is lon/lat).
 
     Callbacks are attached by :meth:`bind`, after the session exists.
     """
 
-    def __init__(self, gui: Any) -> None:
+    def __init__(self, gui: Any, tiles: TileSource | None = None, attribution: str | None = None) -> None:
         self._quiet = False
         self._maps: dict[Any, Minimap] = {}
+        self._tiles, self._attribution = tiles, attribution
+        self._shown: tuple[Any, int, float | None] | None = None
         with gui.add_folder("Selection"):
             self.camera = gui.add_dropdown("Camera", (NO_CAMERA,), disabled=True,
                                            hint="whose image the panel shows")
@@ -245,14 +261,25 @@ class SelectionPanel:
         key is seen (the track is drawn once and cached, see :class:`~odoviz_server.viewer.minimap.Minimap`)."""
         track = self._maps.get(key)
         if track is None:
-            track = self._maps[key] = Minimap(xy(), MINIMAP_SIZE, lonlat=lonlat)
+            track = self._maps[key] = Minimap(xy(), MINIMAP_SIZE, lonlat=lonlat, tiles=self._tiles,
+                                              attribution=self._attribution,
+                                              on_ready=lambda: self._tiles_arrived(key))
+        self._shown = (key, pose, heading_deg)
         self.minimap.image = track.render(pose, heading_deg)
         self.minimap.visible = True
 
+    def _tiles_arrived(self, key: Any) -> None:
+        """Show the tiled map at once if its track is still the one on screen."""
+        shown, track = self._shown, self._maps.get(key)
+        if shown is not None and shown[0] == key and track is not None and self.minimap.visible:
+            self.minimap.image = track.render(shown[1], shown[2])
+
     def forget_minimaps(self) -> None:
         self._maps.clear()
+        self._shown = None
 
     def clear(self) -> None:
+        self._shown = None
         self.details.content = IDLE_SELECTION
         self.image.visible = False
         self.minimap.visible = False

@@ -9,6 +9,7 @@ holds the session's lock.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -24,12 +25,13 @@ from odoviz_server.memo import Memo
 from odoviz_server.paths import resolve_in_root
 from odoviz_server.registry import Registry
 from odoviz_server.store import TrajectoryStore
+from odoviz_server.tiles import TileSource
 from odoviz_server.viewer import session_state
 from odoviz_server.viewer.curation_panel import CurationPanel
 from odoviz_server.viewer.geometry import ViewOffsets, follow_camera
 from odoviz_server.viewer.layers import TrajectoryLayer, View, sizes_for, warm_up
 from odoviz_server.viewer.offsets_panel import OffsetsPanel
-from odoviz_server.viewer.panels import DataPanel, SamplingPanel, SelectionPanel, TimePanel
+from odoviz_server.viewer.panels import NONE_LOADED, DataPanel, SamplingPanel, SelectionPanel, TimePanel
 from odoviz_server.viewer.picking import (
     camera_picture,
     gps_track,
@@ -62,6 +64,8 @@ class ViewerContext:
     registry: Registry
     data_root: Path
     memo: Memo
+    tiles: TileSource | None = None
+    tile_attribution: str | None = None
 
 
 class Session:
@@ -84,10 +88,10 @@ class Session:
         self._slots = 0
         self._last_marker_pick = 0.0
         gui = client.gui
-        self.data = DataPanel(gui, context.data_root, sorted(context.registry.parsers), self.load)
+        self.data = DataPanel(gui, context.data_root, sorted(context.registry.parsers), self.load, self.remove)
         self.time = TimePanel(gui, self.set_view, rate=self.view.rate)
         self.sampling = SamplingPanel(gui, self.resample, self.activate)
-        self.selection = SelectionPanel(gui)
+        self.selection = SelectionPanel(gui, context.tiles, context.tile_attribution)
         self.offsets_panel = OffsetsPanel(gui, self.set_offsets, self.reset_offsets)
         self.scene_panel = ScenePanel(gui, client.scene, self.set_scene, self.preset_view)
         self.curation = CurationPanel(gui, client.scene, self.layers_active_first, client.send_file_download,
@@ -144,6 +148,37 @@ class Session:
             self.data.show_loaded([la.label for la in self.layers],
                                   f"Drew {len(loaded.trajectory)} poses of `{relative}` in {elapsed:.2f} s.")
         return layer
+
+    def remove(self, label: str) -> bool:
+        """Take trajectory ``label`` out of the scene (its parsed data stays in the shared store).
+        A match involving it, its selection and a replay over it go too; the next load after the
+        last removal is framed and re-centred as a first one. Returns whether it was loaded."""
+        with self.lock:
+            layer = self._layer(label)
+            if layer is None or self.closed:
+                return False
+            if self.curation.result is not None and layer in self.curation.result[:2]:
+                self.curation.clear()
+            if layer.selected is not None:
+                self.player.pause()
+                self.animate.show_playing(False)
+                self.selection.clear()
+            layer.remove()
+            self.layers.remove(layer)
+            if not self.layers:
+                self.active = self.origin = self.sizes = None
+                self.curation.refresh_targets()
+                self.sampling.show([], NONE_LOADED, 10.0, math.inf)
+                self.offsets_panel.show(None, ViewOffsets())
+            elif layer is self.active:
+                self._activate(self.layers[-1])
+            else:
+                self._activate(self.active or self.layers[-1])
+            self.scene_panel.show_cloud_controls(any(la.loaded.trajectory.point_cloud is not None
+                                                     for la in self.layers))
+            self.scene_panel.fit(self._extent(), self.scene_panel.read())
+            self.data.show_loaded([la.label for la in self.layers], f"Removed {label}.")
+        return True
 
     def set_view(self, mode: str, rate: float) -> None:
         """Time on z: place every trajectory again and move the existing handles."""

@@ -13,11 +13,13 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import httpx
 import pytest
+from tile_server import TileServer, serve_tiles
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox",
@@ -53,16 +55,38 @@ def browser() -> Iterator[Any]:
 
 
 @pytest.fixture(scope="module")
-def viewer_url(tmp_path_factory: pytest.TempPathFactory, browser: Any, demo_root: Path) -> Iterator[str]:
+def tiles() -> Iterator[TileServer]:
+    """A local tile server standing in for OpenStreetMap (no network here)."""
+    with serve_tiles() as server:
+        yield server
+
+
+@pytest.fixture(scope="module")
+def viewer_url(tmp_path_factory: pytest.TempPathFactory, browser: Any, demo_root: Path,
+               tiles: TileServer) -> Iterator[str]:
     """``http://127.0.0.1:<port>/viewer/`` of a real server on the demo (with images), one per module
-    (the demo itself is generated once per session)."""
-    state = tmp_path_factory.mktemp("viewer-state")
-    demo = demo_root
+    (the demo itself is generated once per session), its mini-map tiles from ``tiles``."""
+    with serve(demo_root, tmp_path_factory.mktemp("viewer-state"), tiles) as url:
+        yield url
+
+
+@pytest.fixture(scope="module")
+def real_viewer_url(tmp_path_factory: pytest.TempPathFactory, browser: Any, shared_data: Path,
+                    tiles: TileServer) -> Iterator[str]:
+    """The same on the real samples of ../shared/data."""
+    with serve(shared_data, tmp_path_factory.mktemp("real-viewer-state"), tiles) as url:
+        yield url
+
+
+@contextmanager
+def serve(data_root: Path, state: Path, tiles: TileServer) -> Iterator[str]:
+    """Run `odoviz serve` on ``data_root`` until the block ends; yields the viewer's URL."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = int(s.getsockname()[1])
-    env = {**os.environ, "ODOVIZ_STATE_DIR": str(state)}
-    proc = subprocess.Popen([sys.executable, "-m", "odoviz_server.cli", "serve", "--data", str(demo),
+    env = {**os.environ, "ODOVIZ_STATE_DIR": str(state), "ODOVIZ_TILES": tiles.url,
+           "ODOVIZ_TILES_ATTRIBUTION": "(c) test tiles"}
+    proc = subprocess.Popen([sys.executable, "-m", "odoviz_server.cli", "serve", "--data", str(data_root),
                              "--port", str(port)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     base = f"http://127.0.0.1:{port}"
@@ -84,20 +108,32 @@ def viewer_url(tmp_path_factory: pytest.TempPathFactory, browser: Any, demo_root
         proc.wait(timeout=10)
 
 
-@pytest.fixture()
-def open_viewer(browser: Any, viewer_url: str) -> Iterator[Any]:
-    """A function opening the viewer in a new browser context (a new tab session): returns the page."""
-    contexts: list[Any] = []
-
+def _opener(browser: Any, url: str, contexts: list[Any]) -> Any:
     def open_page() -> Any:
         context = browser.new_context(viewport=VIEWPORT)
         contexts.append(context)
         page = context.new_page()
         page.set_default_timeout(20_000)
-        page.goto(viewer_url)
+        page.goto(url)
         page.get_by_text("Loaded: none").wait_for()
         return page
 
-    yield open_page
+    return open_page
+
+
+@pytest.fixture()
+def open_viewer(browser: Any, viewer_url: str) -> Iterator[Any]:
+    """A function opening the viewer in a new browser context (a new tab session): returns the page."""
+    contexts: list[Any] = []
+    yield _opener(browser, viewer_url, contexts)
+    for context in contexts:
+        context.close()
+
+
+@pytest.fixture()
+def open_real_viewer(browser: Any, real_viewer_url: str) -> Iterator[Any]:
+    """As ``open_viewer``, on the real samples."""
+    contexts: list[Any] = []
+    yield _opener(browser, real_viewer_url, contexts)
     for context in contexts:
         context.close()

@@ -113,3 +113,34 @@ def wait_index_above(page: Any, value: int, timeout_s: float = 15.0) -> int:
         if time.monotonic() > deadline:
             pytest.fail(f"the selected Index never went above {value}")
         page.wait_for_timeout(100)
+
+
+#: Reads the Selection folder's mini-map (the only 256×256 image of the page) as RGBA bytes.
+_MINIMAP_JS = """() => {
+  const img = Array.from(document.querySelectorAll('img'))
+    .find(i => i.complete && i.naturalWidth === 256 && i.naturalHeight === 256);
+  if (!img) return null;
+  const canvas = document.createElement('canvas');
+  canvas.width = canvas.height = 256;
+  const ctx = canvas.getContext('2d');
+  ctx.drawImage(img, 0, 0);
+  return Array.from(ctx.getImageData(0, 0, 256, 256).data);
+}"""
+
+
+def minimap_pixels(page: Any) -> np.ndarray | None:
+    """(256, 256, 3) RGB of the mini-map as the browser shows it, or None before it is shown."""
+    data = page.evaluate(_MINIMAP_JS)
+    return None if data is None else np.array(data, np.uint8).reshape(256, 256, 4)[:, :, :3]
+
+
+def wait_for_minimap(page: Any, predicate: Any, timeout_s: float = 15.0) -> np.ndarray:
+    """Poll the mini-map until ``predicate(rgb)`` holds; fail with the last picture's colours."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        rgb = minimap_pixels(page)
+        if rgb is not None and predicate(rgb):
+            return rgb
+        if time.monotonic() > deadline:
+            pytest.fail(f"mini-map never matched; last: {None if rgb is None else np.unique(rgb.reshape(-1, 3), axis=0)[:8]}")
+        time.sleep(0.2)
