@@ -1,0 +1,2 @@
+"""HTMap results core: byte-exact readers and writers of HTMap's output files, ground-truth loops,
+HTMap's precision/recall protocol and location statistics, and the viewer overlay (HTMAP.md §2, §4)."""

@@ -1,0 +1,184 @@
+"""HTMap's evaluation protocol (HTMAP.md §4.2, after ``matlab/PR.m`` and ``PR_curve.m``) and the
+location statistics of a run (§4.3, METHODS.md §8).
+
+Per image i with a detection, c = its **first** loop (HTMap never writes more than one): a TP if the
+GT row i holds some j in the window [c − m, c + m + 1] (asymmetric, as HTMap's code has it; clipped to
+[0, N − 1]), else a FP (a wrong loop is not also counted as a FN). Without a detection: TN if the GT
+row is empty, else FN. P = TP / (TP + FP), R = TP / (TP + FN), NaN when the denominator is 0 (``None``
+in the JSON-ready dicts). m (``margin``) defaults to 10, HTMap's ``gt_neigh``; the thesis uses 50 on St Lucia.
+
+Continuity = share of locations holding fewer than ``t_ci`` images; **lower is better** (fewer
+fragments). Neither HTMAP.md nor METHODS.md gives the thesis's t_ci, so the default
+:data:`DEFAULT_T_CI` = 5 is this project's choice (a location of fewer than 5 images is a sliver of
+road at any of the sampling distances METHODS.md §2 lists); pass the thesis value when known.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from odoviz_server.errors import ConfError
+from odoviz_server.htmap.loops import Loops
+
+DEFAULT_MARGIN = 10
+DEFAULT_T_CI = 5
+DEFAULT_BINS = 20
+
+
+@dataclass(frozen=True)
+class PRCounts:
+    """TP, FP, TN, FN counts of one run under HTMap's protocol, and the margin m used."""
+
+    tp: int
+    fp: int
+    tn: int
+    fn: int
+    margin: int
+
+    @property
+    def precision(self) -> float:
+        """TP / (TP + FP); NaN without detections."""
+        return self.tp / (self.tp + self.fp) if self.tp + self.fp else math.nan
+
+    @property
+    def recall(self) -> float:
+        """TP / (TP + FN); NaN when there is nothing to find."""
+        return self.tp / (self.tp + self.fn) if self.tp + self.fn else math.nan
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: counts, margin, and precision/recall with NaN as None."""
+        return {"tp": self.tp, "fp": self.fp, "tn": self.tn, "fn": self.fn, "margin": self.margin,
+                "precision": _json_float(self.precision), "recall": _json_float(self.recall)}
+
+
+def _json_float(x: float) -> float | None:
+    return None if math.isnan(x) else x
+
+
+def _check_margin(margin: int) -> int:
+    if isinstance(margin, bool) or not isinstance(margin, int | np.integer) or margin < 0:
+        raise ConfError(f"margin must be an integer >= 0, got {margin!r}")
+    return int(margin)
+
+
+def pr_counts(loops: Loops, gt: Loops, margin: int = DEFAULT_MARGIN) -> PRCounts:
+    """Count TP/FP/TN/FN of ``loops`` against ``gt`` (both over the same N images); O(N log M).
+
+    Raises:
+        ConfError: a negative margin, or N differing between the detections and the ground truth.
+    """
+    m = _check_margin(margin)
+    n = loops.n_images
+    if gt.n_images != n:
+        raise ConfError(f"the detections cover {n} images but the ground truth {gt.n_images}")
+    c = loops.first()
+    detected = c >= 0
+    gt_any = np.diff(gt.indptr) > 0
+    # GT rows are sorted, so every pair (i, j) is one sortable key i·N + j; the window holds a GT match
+    # iff the keys between i·N + lo and i·N + hi are not empty.
+    keys = gt.query * n + gt.indices
+    if np.any(keys[1:] < keys[:-1]):  # a GT built by hand may hold unsorted rows
+        keys = np.sort(keys)
+    i = np.flatnonzero(detected).astype(np.int64)
+    lo = np.maximum(c[i] - m, 0)
+    hi = np.minimum(c[i] + m + 1, n - 1)
+    hits = np.searchsorted(keys, i * n + hi, side="right") - np.searchsorted(keys, i * n + lo, side="left")
+    tp = int(np.count_nonzero(hits > 0))
+    missed = ~detected
+    return PRCounts(tp=tp, fp=len(i) - tp, tn=int(np.count_nonzero(missed & ~gt_any)),
+                    fn=int(np.count_nonzero(missed & gt_any)), margin=m)
+
+
+def evaluate_loops(loops: Loops, gt: Loops, margin: int = DEFAULT_MARGIN) -> dict[str, Any]:
+    """:func:`pr_counts` as a JSON-ready dict (precision/recall None where undefined)."""
+    return pr_counts(loops, gt, margin).to_dict()
+
+
+def recall_at_100_precision(runs: Mapping[Any, Loops], gt: Loops, margin: int = DEFAULT_MARGIN) -> dict[str, Any]:
+    """Recall at 100 % precision over a sweep (e.g. one run per t_inliers).
+
+    Returns:
+        ``recall_at_100_precision``: the highest recall among runs with P = 1 (0.0 if none reaches it),
+        ``run``: the key of that run (None if none), ``best``: the run ``PR_curve.m`` keeps (highest P,
+        then highest R; NaN counts as lowest), and ``runs``: every run's :meth:`PRCounts.to_dict` with its key.
+    """
+    if not runs:
+        raise ConfError("recall at 100 % precision needs at least one run")
+    results = [(key, pr_counts(loops, gt, margin)) for key, loops in runs.items()]
+    perfect = [(r.recall, k) for k, r in results if r.precision == 1.0]
+    best_r, best_k = max(perfect, key=lambda t: t[0]) if perfect else (0.0, None)
+    ranked = max(results, key=lambda kr: (_rank(kr[1].precision), _rank(kr[1].recall)))
+    return {"recall_at_100_precision": best_r, "run": best_k, "margin": _check_margin(margin),
+            "best": {"run": ranked[0], **ranked[1].to_dict()},
+            "runs": [{"run": k, **r.to_dict()} for k, r in results]}
+
+
+def _rank(x: float) -> float:
+    return -1.0 if math.isnan(x) else x
+
+
+def location_sizes(img2loc: np.ndarray) -> np.ndarray:
+    """(L,) int64 images per location, for the location ids that occur, in id order."""
+    counts = np.bincount(check_img2loc(img2loc))
+    return counts[counts > 0]
+
+
+def check_img2loc(img2loc: np.ndarray) -> np.ndarray:
+    """``img2loc`` as (N,) int64; ConfError unless it is 1-D with integer ids >= 0."""
+    a = np.asarray(img2loc)
+    if a.ndim != 1 or a.dtype.kind not in "iu" or (a.size and a.min() < 0):
+        raise ConfError(f"img2loc must be a 1-D array of location ids >= 0, got {a.dtype} {a.shape}")
+    return a.astype(np.int64)
+
+
+def continuity(img2loc: np.ndarray, t_ci: int = DEFAULT_T_CI) -> float:
+    """Share of locations with fewer than ``t_ci`` images (lower is better); NaN without locations."""
+    if isinstance(t_ci, bool) or not isinstance(t_ci, int | np.integer) or t_ci < 1:
+        raise ConfError(f"t_ci must be an integer >= 1, got {t_ci!r}")
+    sizes = location_sizes(img2loc)
+    return float(np.count_nonzero(sizes < t_ci) / len(sizes)) if len(sizes) else math.nan
+
+
+def size_histogram(sizes: np.ndarray, bins: int = DEFAULT_BINS) -> dict[str, list[int]]:
+    """Histogram of images per location for a chart, on integer bin edges.
+
+    Returns:
+        ``edges`` (B + 1 ints, starting at 1) and ``counts`` (B ints): bin k counts the locations with
+        ``edges[k] <= size < edges[k + 1]``; every bin has the same integer width, at most ``bins`` bins.
+    """
+    if isinstance(bins, bool) or not isinstance(bins, int) or bins < 1:
+        raise ConfError(f"bins must be an integer >= 1, got {bins!r}")
+    sizes = np.asarray(sizes, np.int64)
+    top = int(sizes.max()) if sizes.size else 1
+    width = max(1, -(-top // bins))  # ceil(top / bins)
+    edges = np.arange(1, top + width + 1, width)
+    counts = np.bincount((sizes - 1) // width, minlength=len(edges) - 1)[:len(edges) - 1]
+    return {"edges": edges.tolist(), "counts": counts.tolist()}
+
+
+def location_stats(img2loc: np.ndarray, loops: Loops, t_ci: int = DEFAULT_T_CI,
+                   bins: int = DEFAULT_BINS) -> dict[str, Any]:
+    """JSON-ready statistics of a run.
+
+    Returns:
+        ``n_images``; ``n_locations`` (distinct ids; OdoViz showed ``max_location_id`` instead, one
+        less); ``location_ids`` (those that occur, ascending) and ``images_per_location`` (aligned); ``histogram``
+        (:func:`size_histogram`); ``continuity`` with its ``t_ci`` (lower is better, None without
+        locations); ``loop_count`` (pairs) and ``images_with_loops``.
+    """
+    per_id = np.bincount(check_img2loc(img2loc))
+    ids = np.flatnonzero(per_id)
+    sizes = per_id[ids]
+    cont = continuity(img2loc, t_ci)
+    if loops.n_images != len(img2loc):
+        raise ConfError(f"img2loc has {len(img2loc)} images but the loops cover {loops.n_images}")
+    return {"n_images": len(img2loc), "n_locations": len(sizes),
+            "max_location_id": int(np.max(img2loc)) if len(img2loc) else None,
+            "location_ids": ids.tolist(), "images_per_location": sizes.tolist(), "histogram": size_histogram(sizes, bins),
+            "continuity": _json_float(cont), "t_ci": int(t_ci), "continuity_lower_is_better": True,
+            "loop_count": loops.count, "images_with_loops": int(np.count_nonzero(np.diff(loops.indptr)))}
