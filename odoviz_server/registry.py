@@ -35,6 +35,7 @@ BUILTIN_PACKAGES = ("odoviz_server.parsers", "odoviz_server.plugins")
 HOOKS: dict[str, str] = {
     "add_parser": "a Parser subclass: a dataset format the server can load",
     "add_router": "a FastAPI APIRouter mounted under /api/plugins/<plugin name>/",
+    "add_viewer_panel": "a factory of a 3D-viewer panel, called once per browser tab",
 }
 
 
@@ -53,6 +54,7 @@ class Registry:
 
     parsers: dict[str, type[Parser]] = field(default_factory=dict)
     routers: dict[str, Any] = field(default_factory=dict)
+    viewer_panels: dict[str, Callable[..., Any]] = field(default_factory=dict)
     plugins: list[PluginRecord] = field(default_factory=list)
     _parser_owner: dict[str, str] = field(default_factory=dict)
     _current: str = ""
@@ -79,6 +81,16 @@ class Registry:
             raise PluginError(f"plugin {self._current!r} registered two routers")
         self.routers[self._current] = router
         self._provided.append("router")
+
+    def add_viewer_panel(self, factory: Callable[..., Any]) -> None:
+        """Register ``factory(context: PanelContext) -> ViewerPanel`` (``odoviz_server.viewer.extensions``):
+        each browser tab of the 3D viewer calls it once to add this plugin's folder and scene nodes."""
+        if not callable(factory):
+            raise PluginError(f"plugin {self._current!r}: add_viewer_panel needs a callable, got {factory!r}")
+        if self._current in self.viewer_panels:
+            raise PluginError(f"plugin {self._current!r} registered two viewer panels")
+        self.viewer_panels[self._current] = factory
+        self._provided.append("viewer panel")
 
     # -- queries ---------------------------------------------------------------------------------
     def parser(self, name: str) -> type[Parser]:

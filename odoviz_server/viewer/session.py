@@ -28,6 +28,7 @@ from odoviz_server.store import TrajectoryStore
 from odoviz_server.tiles import TileSource
 from odoviz_server.viewer import session_state
 from odoviz_server.viewer.curation_panel import CurationPanel
+from odoviz_server.viewer.extensions import PanelContext, ViewerPanel, start_panels, tell
 from odoviz_server.viewer.geometry import ViewOffsets, follow_camera
 from odoviz_server.viewer.layers import TrajectoryLayer, View, sizes_for, warm_up
 from odoviz_server.viewer.offsets_panel import OffsetsPanel
@@ -106,6 +107,7 @@ class Session:
         self.player = Player(self._play_step, lambda: self.animate.delay_ms / 1000.0,
                              lambda: self.animate.show_playing(False))
         self.step_keys = add_step_keys(gui, self.step)
+        self.plugin_panels = self._plugin_panels()
         self.tracker = SaveTracker()
         self._stored: ViewerState | None = None
         self.state_panel = StatePanel(gui, self.save, self.download_state, self.import_state, self.restore_saved)
@@ -178,6 +180,8 @@ class Session:
                                                      for la in self.layers))
             self.scene_panel.fit(self._extent(), self.scene_panel.read())
             self.data.show_loaded([la.label for la in self.layers], f"Removed {label}.")
+            if not self.layers:
+                self._tell("layers_changed")
         return True
 
     def set_view(self, mode: str, rate: float) -> None:
@@ -190,6 +194,7 @@ class Session:
                 for layer in self.layers:
                     layer.move()
                 self.curation.redraw()
+                self._tell("redraw")
 
     def resample(self, every_m: float, every_deg: float) -> None:
         """Adaptive sampling of the active trajectory with new thresholds (the sliders moved)."""
@@ -198,6 +203,7 @@ class Session:
             if layer is None:
                 return
             count = layer.resample(every_m, every_deg)
+            self._tell("layers_changed")
             self.sampling.show_count(count, len(layer.loaded.trajectory), every_m, every_deg)
 
     def activate(self, label: str) -> None:
@@ -222,6 +228,7 @@ class Session:
         self._stop_threads()
         with self.lock:
             self.closed = True
+            self._tell("close")
             for layer in self.layers:
                 layer.remove()
             self.layers.clear()
@@ -236,6 +243,19 @@ class Session:
                            layer.every_m, layer.every_deg)
         self.sampling.show_count(len(layer.sampled), len(layer.loaded.trajectory), layer.every_m,
                                  layer.every_deg)
+        self._tell("layers_changed")
+
+    def _plugin_panels(self) -> dict[str, ViewerPanel]:
+        client = self.client
+        context = PanelContext(client.gui, client.scene, self.layers_active_first, self.context.data_root,
+                               self.context.store, self.context.memo,
+                               lambda title, message: client.add_notification(title, message,
+                                                                             auto_close_seconds=8.0),
+                               client.send_file_download, self.lock)
+        return start_panels(self.context.registry.viewer_panels, context)
+
+    def _tell(self, event: str) -> None:
+        tell(self.plugin_panels, event)
 
     def _pick(self, layer: TrajectoryLayer, pose: int) -> None:
         self._last_marker_pick = time.monotonic()
@@ -283,6 +303,7 @@ class Session:
             with self.client.atomic():
                 layer.move()
                 self.curation.redraw()
+                self._tell("redraw")
             self.scene_panel.fit(self._extent(), self.scene_panel.read())
 
     def reset_offsets(self, label: str | None = None) -> None:

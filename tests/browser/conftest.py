@@ -137,3 +137,23 @@ def open_real_viewer(browser: Any, real_viewer_url: str) -> Iterator[Any]:
     yield _opener(browser, real_viewer_url, contexts)
     for context in contexts:
         context.close()
+
+
+@pytest.fixture()
+def open_real_page(browser: Any, real_viewer_url: str) -> Iterator[Any]:
+    """A function opening ``path`` (e.g. ``/static/review.html?...``) of the real-samples server in a
+    new browser context: returns the page (not waited on)."""
+    contexts: list[Any] = []
+    base = real_viewer_url.removesuffix("/viewer/")
+
+    def open_page(path: str) -> Any:
+        context = browser.new_context(viewport=VIEWPORT)
+        contexts.append(context)
+        page = context.new_page()
+        page.set_default_timeout(20_000)
+        page.goto(base + path)
+        return page
+
+    yield open_page
+    for context in contexts:
+        context.close()

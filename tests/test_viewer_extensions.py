@@ -1,0 +1,84 @@
+"""The add_viewer_panel hook: a plugin file's panel is built once per tab, adds its own folder, and
+hears of loads, time-on-z changes and the tab closing; a failing plugin panel leaves the tab working."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import test_viewer_offsets_panel as stand_in
+import viser
+
+from odoviz_server.errors import PluginError
+from odoviz_server.registry import Registry, build_registry
+from odoviz_server.viewer.session import Session, ViewerContext
+
+PLUGIN = '''
+EVENTS = []
+
+class Panel:
+    def __init__(self, context):
+        self.context = context
+        with context.gui.add_folder("Recorder"):
+            self.text = context.gui.add_markdown("none")
+    def redraw(self):
+        EVENTS.append(("redraw", [la.label for la in self.context.layers()]))
+    def layers_changed(self):
+        EVENTS.append(("layers_changed", [la.label for la in self.context.layers()]))
+    def close(self):
+        EVENTS.append(("close", []))
+
+def register(registry):
+    registry.add_viewer_panel(Panel)
+'''
+BROKEN = '''
+def register(registry):
+    registry.add_viewer_panel(lambda context: 1 / 0)
+'''
+
+
+@pytest.fixture()
+def plugin_session(tmp_path: Path, context: ViewerContext) -> Iterator[tuple[Session, list]]:
+    (tmp_path / "recorder.py").write_text(PLUGIN)
+    (tmp_path / "broken.py").write_text(BROKEN)
+    registry = build_registry([tmp_path], use_entry_points=False)
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    ctx = ViewerContext(context.store, registry, context.data_root, context.memo)
+    session = Session(stand_in.ServerAsClient(server), ctx)  # type: ignore[arg-type]
+    try:
+        panel = session.plugin_panels["recorder"]
+        yield session, type(panel).__init__.__globals__["EVENTS"]  # the plugin file's own list
+    finally:
+        session.close()
+        server.stop()
+
+
+context = stand_in.context
+
+
+def test_a_plugin_panel_hears_the_session(plugin_session: tuple[Session, list]) -> None:
+    session, events = plugin_session
+    assert set(session.plugin_panels) == {"recorder"}  # "broken" failed to start and was left out
+    layer = session.load(stand_in.KITTI)
+    assert layer is not None and ("layers_changed", [layer.label]) in events
+    events.clear()
+    session.set_view("index", 0.1)
+    assert events == [("redraw", [layer.label])]
+    session.remove(layer.label)
+    assert events[-1] == ("layers_changed", [])
+    session.close()
+    assert events[-1] == ("close", [])
+
+
+def test_the_hook_checks_its_argument() -> None:
+    registry = Registry()
+    registry._current = "mine"
+    with pytest.raises(PluginError, match="callable"):
+        registry.add_viewer_panel(42)  # type: ignore[arg-type]
+    registry.add_viewer_panel(lambda context: None)
+    with pytest.raises(PluginError, match="two viewer panels"):
+        registry.add_viewer_panel(lambda context: None)
