@@ -62,7 +62,7 @@ context = stand_in.context
 
 def test_a_plugin_panel_hears_the_session(plugin_session: tuple[Session, list]) -> None:
     session, events = plugin_session
-    assert set(session.plugin_panels) == {"recorder"}  # "broken" failed to start and was left out
+    assert "recorder" in session.plugin_panels and "broken" not in session.plugin_panels  # failed to start
     layer = session.load(stand_in.KITTI)
     assert layer is not None and ("layers_changed", [layer.label]) in events
     events.clear()

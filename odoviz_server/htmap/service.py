@@ -1,0 +1,220 @@
+"""What the HTMap overlay plugin's API and viewer panel share: data-root paths in, an overlay of a
+result on a sampled trajectory out, with its statistics and (given a ground truth) its evaluation.
+
+Parsed inputs are memoised by file stamps (real path, size, mtime), so a result or a ground truth is
+read once until its file changes. Every user path goes through :func:`resolve_in_root`. HTMap runs
+on the sampled frames in sampling order (HTMAP.md §2), so image i of a result is sampled pose i and
+its count must equal the sampled pose count; the mismatch error names both numbers.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from odoviz_server.errors import ConfError, NotFoundError, OdovizError, ParseError
+from odoviz_server.htmap.evaluate import (
+    DEFAULT_MARGIN,
+    DEFAULT_T_CI,
+    evaluate_loops,
+    location_stats,
+    recall_at_100_precision,
+)
+from odoviz_server.htmap.groundtruth import read_ground_truth
+from odoviz_server.htmap.loops import Loops
+from odoviz_server.htmap.overlay import LOOP_RGB, Overlay, build_overlay
+from odoviz_server.htmap.results import FILE_RE, HTMapResult, ResultSet, find_result_sets, load_result
+from odoviz_server.memo import Memo
+from odoviz_server.paths import relative_to_root, resolve_in_root
+from odoviz_server.store import stamp
+
+#: Bounds of the search for result folders: folders visited, depth below the start, folders listed.
+DISCOVER_MAX_DIRS = 2000
+DISCOVER_MAX_DEPTH = 6
+DISCOVER_MAX_FOUND = 100
+
+
+def resolve_folder(data_root: Path, relative: str) -> Path:
+    """The data-root folder ``relative``; PathError (403) for hostile paths, NotFoundError if absent
+    or not a folder."""
+    path = resolve_in_root(data_root, relative)
+    if not path.is_dir():
+        raise NotFoundError(f"{relative!r} is not a folder")
+    return path
+
+
+def discover_folders(data_root: Path, under: str = "", *, max_dirs: int = DISCOVER_MAX_DIRS,
+                     max_depth: int = DISCOVER_MAX_DEPTH,
+                     max_found: int = DISCOVER_MAX_FOUND) -> tuple[list[str], bool]:
+    """Folders holding an ``htmap_img2loc_<N>.txt``, breadth first from ``under`` (sorted by name at
+    each level), without following symlinked folders or entering hidden ones.
+
+    Returns:
+        (paths relative to the data root, truncated): truncated is True when a bound stopped the search.
+    """
+    start = resolve_folder(data_root, under)
+    found: list[str] = []
+    queue: deque[tuple[Path, int]] = deque([(start, 0)])
+    visited = 0
+    while queue:
+        if visited >= max_dirs or len(found) >= max_found:
+            return found, True
+        folder, depth = queue.popleft()
+        visited += 1
+        try:
+            entries = sorted(os.scandir(folder), key=lambda e: e.name)
+        except OSError:
+            continue
+        if any(_is_img2loc(e) for e in entries):
+            found.append(relative_to_root(data_root, folder))
+        if depth < max_depth:
+            queue.extend((Path(e.path), depth + 1) for e in entries
+                         if not e.name.startswith(".") and e.is_dir(follow_symlinks=False))
+    return found, False
+
+
+def _is_img2loc(entry: os.DirEntry[str]) -> bool:
+    match = FILE_RE.match(entry.name)
+    return match is not None and match.group(1) == "img2loc" and entry.is_file()
+
+
+def count_lines(path: Path) -> int:
+    """Lines of a text file (a last line without newline counts), read in 1 MB blocks."""
+    lines, last = 0, b"\n"
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            lines += block.count(b"\n")
+            last = block[-1:]
+    return lines + (last != b"\n")
+
+
+def list_sets(folder: Path) -> list[dict[str, Any]]:
+    """The result sets of ``folder``: inliers N, kinds present, whether loadable, and the image count
+    (lines of ``htmap_img2loc_N.txt``; None without one), ascending N."""
+    out = []
+    for n, s in find_result_sets(folder).items():
+        img2loc = s.files.get("img2loc")
+        loops = s.loops_file
+        out.append({"inliers": n, "kinds": sorted(s.files), "loadable": s.loadable,
+                    "n_images": None if img2loc is None else count_lines(img2loc),
+                    "loops_file": None if loops is None else loops.name})
+    return out
+
+
+def choose_set(folder: Path, inliers: int | None) -> ResultSet:
+    """The loadable set of ``folder`` with ``inliers`` (None: the only one).
+
+    Raises:
+        NotFoundError: no loadable set, or none with that N; ConfError: several and none chosen.
+    """
+    sets = {n: s for n, s in find_result_sets(folder).items() if s.loadable}
+    if not sets:
+        raise NotFoundError(f"{folder}: no htmap_img2loc_N.txt with an htmap_loops[_processed]_N.txt")
+    if inliers is None:
+        if len(sets) > 1:
+            raise ConfError(f"{folder} holds several runs (inliers {sorted(sets)}): choose one")
+        return next(iter(sets.values()))
+    if inliers not in sets:
+        raise NotFoundError(f"{folder}: no loadable run with inliers {inliers} (found {sorted(sets)})")
+    return sets[inliers]
+
+
+def cached_result(memo: Memo, folder: Path, inliers: int | None) -> HTMapResult:
+    """:func:`load_result` of one set, memoised by the stamps of the two files it reads."""
+    chosen = choose_set(folder, inliers)
+    files = (chosen.files["img2loc"], chosen.loops_file)
+    key = ("htmap_result", chosen.inliers, *(stamp(p) for p in files if p is not None))
+    return memo.get(key, lambda: load_result(folder, chosen.inliers))
+
+
+def cached_ground_truth(memo: Memo, path: Path) -> Loops:
+    """:func:`read_ground_truth`, memoised by the file's stamp."""
+    return memo.get(("htmap_gt", stamp(path)), lambda: read_ground_truth(path))
+
+
+@dataclass(frozen=True, eq=False)
+class OverlayAnswer:
+    """One result on one sampling.
+
+    Attributes:
+        result: the run (img2loc, loops, inliers, files read).
+        overlay: colours (K, 3) uint8, locations (K,), segments (M, 2) sampled-pose pairs and
+            segment_poses (M, 2) trajectory pose positions (query pose, match pose).
+        sample_index: (K,) int64 trajectory pose position of each sampled pose (= result image).
+        stats: :func:`location_stats`.
+        evaluation: :func:`evaluation` when a ground truth was given, else None.
+    """
+
+    result: HTMapResult
+    overlay: Overlay
+    sample_index: np.ndarray
+    stats: dict[str, Any]
+    evaluation: dict[str, Any] | None
+
+
+def compute_overlay(memo: Memo, data_root: Path, folder: str, inliers: int | None, sample_index: np.ndarray, *,
+                    t_ci: int = DEFAULT_T_CI, ground_truth: str | None = None,
+                    margin: int = DEFAULT_MARGIN) -> OverlayAnswer:
+    """The overlay of run ``inliers`` of data-root folder ``folder`` on sampled poses ``sample_index``.
+
+    Args:
+        sample_index: (K,) pose positions of the trajectory's sampled poses, in sampling order.
+        t_ci: continuity threshold (images per location).
+        ground_truth: optional data-root path of a ``loops_*.csv`` / ``groundtruth_*.mat``.
+        margin: HTMap's evaluation margin m (HTMAP.md §4.2).
+    Raises:
+        PathError (hostile path), NotFoundError, ConfError, or ParseError naming the file: bad tokens,
+        empty files, an image count other than K (both numbers named), a ground truth of another length.
+    """
+    path = resolve_folder(data_root, folder)
+    result = cached_result(memo, path, inliers)
+    index = np.asarray(sample_index, np.int64)
+    overlay = build_overlay(result.img2loc, result.loops, sample_index=index, source=result.files[0])
+    stats = location_stats(result.img2loc, result.loops, t_ci)
+    evaluated = None
+    if ground_truth:
+        evaluated = evaluation(memo, data_root, path, result, ground_truth, margin)
+    return OverlayAnswer(result, overlay, index, stats, evaluated)
+
+
+def evaluation(memo: Memo, data_root: Path, folder: Path, result: HTMapResult, ground_truth: str,
+               margin: int) -> dict[str, Any]:
+    """Precision and recall of ``result`` (HTMAP.md §4.2) and recall at 100 % precision over every
+    loadable run of ``folder`` of the same length (the t_inliers sweep); runs that cannot be read or
+    cover another image count are listed in ``sweep_skipped`` with the reason."""
+    gt_path = resolve_in_root(data_root, ground_truth)
+    gt = cached_ground_truth(memo, gt_path)
+    if gt.n_images != result.n_images:
+        raise ParseError(gt_path, f"the ground truth covers {gt.n_images} images but the HTMap result "
+                         f"{result.files[0].name} has {result.n_images}")
+    runs: dict[int, Loops] = {}
+    skipped: list[dict[str, Any]] = []
+    for n in (s.inliers for s in find_result_sets(folder).values() if s.loadable):
+        try:
+            run = result if n == result.inliers else cached_result(memo, folder, n)
+        except OdovizError as e:
+            skipped.append({"inliers": n, "reason": e.message})
+            continue
+        if run.n_images != gt.n_images:
+            skipped.append({"inliers": n, "reason": f"{run.n_images} images, the ground truth {gt.n_images}"})
+            continue
+        runs[n] = run.loops
+    sweep = recall_at_100_precision(runs, gt, margin)
+    return {"ground_truth": ground_truth, **evaluate_loops(result.loops, gt, margin),
+            "recall_at_100_precision": sweep["recall_at_100_precision"], "sweep": sweep,
+            "sweep_skipped": skipped}
+
+
+def answer_json(answer: OverlayAnswer, data_root: Path, **extra: Any) -> dict[str, Any]:
+    """The JSON-ready answer (numpy arrays stay arrays for orjson); ``extra`` keys go first."""
+    ov, result = answer.overlay, answer.result
+    return {**extra, "inliers": result.inliers, "files": [relative_to_root(data_root, p) for p in result.files],
+            "loops_form": result.loops_form, "n_poses": len(answer.sample_index),
+            "sample_index": answer.sample_index, "locations": ov.locations, "colours_rgb": ov.colours_rgb,
+            "loop_pairs": ov.segment_poses, "loop_images": ov.segments, "loop_rgb": list(LOOP_RGB),
+            "stats": answer.stats, "evaluation": answer.evaluation}

@@ -1,0 +1,88 @@
+"""The retrieval review page on the real epochs (a real `odoviz serve` of ../shared/data): rows,
+colours, selecting an anchor and a match, the k and epoch sliders, keyboard, failures filter. The
+real data.json names images that are not there, so the images are placeholders and must change."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+pytestmark = pytest.mark.browser
+
+PAGE = "/static/review.html?folder=oxford_robotcar/odoviz_robotcar_embeddings"
+YELLOW, BLUE = "rgb(255, 204, 0)", "rgb(51, 153, 255)"
+
+
+def open_review(open_real_page: Any) -> Any:
+    page = open_real_page(PAGE)
+    page.locator("#anchors tbody tr").nth(99).wait_for()
+    page.wait_for_function("document.getElementById('anchor-img').dataset.placeholder === '1'")
+    return page
+
+
+def slide(page: Any, selector: str, value: int) -> None:
+    page.eval_on_selector(selector, "(el, v) => { el.value = String(v); el.dispatchEvent(new Event('input')); }",
+                          value)
+
+
+def colour(page: Any, selector: str) -> str:
+    return str(page.eval_on_selector(selector, "el => getComputedStyle(el).color"))
+
+
+def test_select_rows_and_matches(open_real_page: Any) -> None:
+    page = open_review(open_real_page)
+    assert page.locator("#epoch-label").text_content() == "50"
+    assert page.locator("#anchors thead th").count() == 6  # anchor + k = 5
+    assert colour(page, "#anchors td.gt:not(.sel)") == YELLOW
+    first = page.locator("#anchor-img").get_attribute("data-src")
+    page.locator("#anchors tbody tr[data-anchor='7'] td").first.click()
+    page.wait_for_function(f"document.getElementById('anchor-img').dataset.src !== {first!r}")
+    page.wait_for_function("document.getElementById('anchor-img').dataset.placeholder === '1'")
+    assert page.locator("#anchors tr.current").get_attribute("data-anchor") == "7"
+    assert page.locator("#anchor-caption").text_content().startswith("anchor slot 7")
+    page.locator("#anchors tr.current td").nth(3).click()  # the third match of anchor 7
+    assert colour(page, "#anchors tr.current td.sel") == BLUE
+    assert page.locator("#match-caption").text_content().startswith("match 3")
+    page.locator("#strip figure").nth(1).click()  # thumbnails select too
+    assert page.locator("#match-caption").text_content().startswith("match 2")
+    page.keyboard.press("ArrowDown")
+    assert page.locator("#anchors tr.current").get_attribute("data-anchor") == "8"
+    page.keyboard.press("ArrowRight")
+    assert page.locator("#match-caption").text_content().startswith("match 3")
+    border = page.eval_on_selector("#anchor-img", "el => getComputedStyle(el).borderTopColor")
+    assert border == YELLOW
+    assert page.eval_on_selector("#match-img", "el => getComputedStyle(el).borderTopColor") == BLUE
+
+
+def test_k_and_epoch_sliders(open_real_page: Any) -> None:
+    page = open_review(open_real_page)
+    numbers = page.locator("#metric-numbers").text_content()
+    slide(page, "#k", 10)
+    page.locator("#anchors thead th").nth(10).wait_for()
+    assert page.locator("#k-label").text_content() == "10" and page.locator("#strip figure").count() == 10
+    assert "recall@10" in page.locator("#metric-numbers").text_content()
+    src = page.locator("#anchor-img").get_attribute("data-src")
+    slide(page, "#epoch", 6)
+    page.wait_for_function("document.getElementById('epoch-label').textContent === '6520'")
+    page.wait_for_function(f"document.getElementById('anchor-img').dataset.src !== {src!r}")
+    assert "epoch 6520" in page.locator("#metric-numbers").text_content()
+    assert page.locator("#metric-numbers").text_content() != numbers
+    page.keyboard.press("[")
+    page.wait_for_function("document.getElementById('epoch-label').textContent === '5440'")
+    page.keyboard.press("PageDown")
+    page.wait_for_function("document.getElementById('epoch-label').textContent === '6520'")
+
+
+def test_failures_filter_and_twins(open_real_page: Any) -> None:
+    page = open_review(open_real_page)
+    slide(page, "#k", 1)
+    page.locator("#failures").check()
+    page.wait_for_function("document.querySelectorAll('#anchors tbody tr').length < 100")
+    rows = page.locator("#anchors tbody tr").count()
+    assert rows == 20  # epoch 50: recall@1 = 0.80 with twins kept
+    assert page.locator("#anchors tbody td.gt").count() == 0  # every shown anchor misses at k = 1
+    assert "20 of 100 anchors · twins kept" in page.locator("#shown").text_content()
+    page.locator("#twins").uncheck()
+    page.wait_for_function("document.getElementById('shown').textContent.includes('twins dropped')")
+    assert page.locator("#anchors tbody tr").count() >= rows
