@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI
@@ -10,9 +12,10 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from odoviz_server import __version__
-from odoviz_server.api import curation, files, images, parsers, plugins, trajectories
+from odoviz_server.api import curation, files, images, jobs, parsers, plugins, trajectories
 from odoviz_server.api.errors import install_error_handlers
 from odoviz_server.errors import NotFoundError
+from odoviz_server.jobs import JobRunner
 from odoviz_server.memo import Memo
 from odoviz_server.registry import Registry, build_registry
 from odoviz_server.settings import Settings
@@ -35,19 +38,32 @@ def create_app(settings: Settings, registry: Registry | None = None) -> FastAPI:
         raise NotFoundError(f"data root {settings.data_root} is not a directory")
     registry = build_registry(settings.plugin_dirs) if registry is None else registry
     app = FastAPI(title="odoviz-server", version=__version__,
-                  description="Browse, inspect and curate trajectories of driving datasets.")
+                  description="Browse, inspect and curate trajectories of driving datasets.", lifespan=_lifespan)
     app.state.settings = settings
     app.state.registry = registry
     app.state.store = TrajectoryStore(registry, settings.cache_dir, data_root=settings.data_root,
                                       memory_items=settings.memory_trajectories)
     app.state.memo = Memo()
+    # Started on startup (or lazily on first use), stopped on shutdown: see _lifespan.
+    app.state.jobs = JobRunner(settings.state_dir, settings.data_root, registry.job_kinds.values(),
+                               plugin_dirs=settings.plugin_dirs)
     install_error_handlers(app)
-    for module in (files, parsers, plugins, trajectories, curation, images):
+    for module in (files, parsers, plugins, trajectories, curation, images, jobs):
         app.include_router(module.router)
     plugins.mount_plugin_routers(app, registry)
     mount_web_ui(app)
     mount_viewer(app)
     return app
+
+
+@asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    """Start the job runner (orphaned jobs become interrupted); on shutdown stop it (running ones too)."""
+    app.state.jobs.start()
+    try:
+        yield
+    finally:
+        app.state.jobs.stop()
 
 
 def mount_web_ui(app: FastAPI) -> None:

@@ -114,6 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     from odoviz_server.cli_curation import add_curation_commands  # it imports this module's helpers
 
     add_curation_commands(sub, common)
+    from odoviz_server.cli_jobs import add_jobs_commands
+
+    add_jobs_commands(sub, common)
     return top
 
 

@@ -23,7 +23,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from odoviz_server.errors import PluginError, UnknownParserError
+from odoviz_server.errors import OdovizError, PluginError, UnknownParserError
 from odoviz_server.parser import Parser
 from odoviz_server.textio import read_head
 
@@ -36,6 +36,7 @@ HOOKS: dict[str, str] = {
     "add_parser": "a Parser subclass: a dataset format the server can load",
     "add_router": "a FastAPI APIRouter mounted under /api/plugins/<plugin name>/",
     "add_viewer_panel": "a factory of a 3D-viewer panel, called once per browser tab",
+    "add_job_kind": "a JobKind subclass: a kind of compute job the job runner offers (docs/jobs.md)",
 }
 
 
@@ -55,6 +56,7 @@ class Registry:
     parsers: dict[str, type[Parser]] = field(default_factory=dict)
     routers: dict[str, Any] = field(default_factory=dict)
     viewer_panels: dict[str, Callable[..., Any]] = field(default_factory=dict)
+    job_kinds: dict[str, Any] = field(default_factory=dict)  # name -> JobKind subclass
     plugins: list[PluginRecord] = field(default_factory=list)
     _parser_owner: dict[str, str] = field(default_factory=dict)
     _current: str = ""
@@ -91,6 +93,19 @@ class Registry:
             raise PluginError(f"plugin {self._current!r} registered two viewer panels")
         self.viewer_panels[self._current] = factory
         self._provided.append("viewer panel")
+
+    def add_job_kind(self, kind: Any) -> None:
+        """Register a ``JobKind`` subclass (``odoviz_server.jobs.kinds``) under ``kind.name``."""
+        from odoviz_server.jobs.kinds import check_kind
+
+        try:
+            check_kind(kind)
+        except OdovizError as e:
+            raise PluginError(f"plugin {self._current!r}: add_job_kind: {e.message}") from None
+        if kind.name in self.job_kinds:
+            raise PluginError(f"job kind {kind.name!r} registered twice (second time by {self._current!r})")
+        self.job_kinds[kind.name] = kind
+        self._provided.append(f"job kind:{kind.name}")
 
     # -- queries ---------------------------------------------------------------------------------
     def parser(self, name: str) -> type[Parser]:
