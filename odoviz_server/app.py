@@ -44,6 +44,8 @@ def create_app(settings: Settings, registry: Registry | None = None) -> FastAPI:
     app.state.store = TrajectoryStore(registry, settings.cache_dir, data_root=settings.data_root,
                                       memory_items=settings.memory_trajectories)
     app.state.memo = Memo()
+    #: Called at shutdown, last added first (with a lifespan, Starlette runs no "shutdown" handlers).
+    app.state.on_shutdown = []
     # Started on startup (or lazily on first use), stopped on shutdown: see _lifespan.
     app.state.jobs = JobRunner(settings.state_dir, settings.data_root, registry.job_kinds.values(),
                                plugin_dirs=settings.plugin_dirs)
@@ -58,12 +60,17 @@ def create_app(settings: Settings, registry: Registry | None = None) -> FastAPI:
 
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
-    """Start the job runner (orphaned jobs become interrupted); on shutdown stop it (running ones too)."""
+    """Start the job runner (orphaned jobs become interrupted); on shutdown stop it (running ones
+    too) and run ``app.state.on_shutdown`` (e.g. the viewer's viser server)."""
     app.state.jobs.start()
     try:
         yield
     finally:
-        app.state.jobs.stop()
+        try:
+            for stop in reversed(app.state.on_shutdown):
+                stop()
+        finally:
+            app.state.jobs.stop()
 
 
 def mount_web_ui(app: FastAPI) -> None:

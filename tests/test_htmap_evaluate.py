@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from odoviz_server.errors import ConfError
 from odoviz_server.htmap.evaluate import (
     continuity,
     evaluate_loops,
+    fplc,
     location_sizes,
     location_stats,
     pr_counts,
@@ -22,6 +24,7 @@ from odoviz_server.htmap.evaluate import (
 )
 from odoviz_server.htmap.groundtruth import read_gt_csv
 from odoviz_server.htmap.loops import Loops
+from odoviz_server.htmap.trace import read_trace, write_trace
 
 
 def oracle(det: list[list[int]], gt: list[list[int]], m: int) -> tuple[int, int, int, int]:
@@ -157,3 +160,91 @@ def test_location_statistics() -> None:
     assert s["histogram"] == {"edges": [1, 4, 7, 10, 13], "counts": [2, 1, 0, 1]}
     assert sum(size_histogram(np.array([1, 1, 40]), 20)["counts"]) == 3
     assert continuity(np.zeros(0, np.int64)) != continuity(np.zeros(0, np.int64))  # NaN without locations
+
+
+# -- FPLC and distinctiveness (HTMAP.md §4.3) ---------------------------------------------------------
+def trace(i: int, filter_size: int, active: int, llc_ids: list[int]) -> dict[str, Any]:
+    """A mapper trace line with only what FPLC reads filled in meaningfully."""
+    return {"image": i, "filter_size": filter_size, "active": active, "llc_ids": llc_ids,
+            "llc_sim": [1.0] * len(llc_ids), "candidate": None, "posterior": None, "matches": None,
+            "inliers": None, "loop": False, "new_location": False, "location": 0}
+
+
+#: images 0-1 in location 0, 2-3 in location 1, 4-5 in location 2
+IMG2LOC = np.array([0, 0, 1, 1, 2, 2], np.int32)
+TRACES = [trace(0, 0, 0, []), trace(1, 0, 0, []), trace(2, 0, 1, [1]), trace(3, 0, 1, [1]),
+          trace(4, 2, 1, [0, 1]), trace(5, 3, 2, [0, 1, 2])]
+
+
+def test_fplc_by_hand() -> None:
+    gt = Loops.from_rows([[], [], [], [], [0], []])
+    r = fplc(TRACES, IMG2LOC, gt, margin=0)
+    # image 4: location 0 holds its GT match 0, location 1 is active (left out) -> 0;
+    # image 5: no GT match, so locations 0 and 1 are false (2 is active) -> 2
+    assert r.per_query.tolist() == [0, 0, 0, 0, 0, 2] and r.queries.tolist() == [False] * 4 + [True] * 2
+    assert (r.total, r.n_queries, r.mean, r.distinctiveness) == (2, 2, 1.0, 1.0)
+    a = fplc(TRACES, IMG2LOC, gt, margin=0, include_active=True)
+    # the active locations now count: location 1 (images 2, 3) for image 4, location 2 (image 4) for image 5
+    assert a.per_query.tolist() == [0, 0, 0, 0, 1, 3] and a.mean == 2.0 and a.distinctiveness == 0.5
+    d = a.to_dict()
+    assert d["fplc_total"] == 4 and d["fplc_queries"] == 2 and d["distinctiveness"] == 0.5 and d["include_active"]
+    assert d["definition"] == "to confirm against the thesis"
+
+
+def test_fplc_margin_and_members_before_the_query() -> None:
+    gt = Loops.from_rows([[], [], [], [], [], [2]])
+    assert fplc(TRACES, IMG2LOC, gt, margin=1).per_query[5] == 0  # 1 (location 0) and 2 (location 1) are near 2
+    assert fplc(TRACES, IMG2LOC, gt, margin=0).per_query[5] == 1  # only location 1 holds image 2
+    # image 4 with GT match 3 and margin 2: the window reaches images 4-5 of location 2, but they are not
+    # older than the query, so location 2 (a candidate here) is still a false one
+    traces = [*TRACES[:4], trace(4, 2, 0, [1, 2]), TRACES[5]]
+    gt4 = Loops.from_rows([[], [], [], [], [3], []])
+    assert fplc(traces, IMG2LOC, gt4, margin=2).per_query[4] == 1
+
+
+def test_fplc_extremes_and_errors(tmp_path: Path) -> None:
+    perfect = fplc(TRACES, IMG2LOC, Loops.from_rows([[], [], [], [], [0], [1, 2]]), margin=0)
+    assert perfect.total == 0 and perfect.distinctiveness == math.inf
+    assert perfect.to_dict()["distinctiveness"] is None and perfect.to_dict()["distinctiveness_infinite"]
+    none = fplc(TRACES[:2], IMG2LOC[:2], Loops.from_rows([[], []]))
+    assert none.n_queries == 0 and math.isnan(none.mean) and none.to_dict()["fplc_mean"] is None
+    with pytest.raises(ConfError, match="one trace per image"):
+        fplc(TRACES[:5], IMG2LOC, Loops.from_rows([[]] * 6))
+    with pytest.raises(ConfError):
+        fplc(TRACES, IMG2LOC, Loops.from_rows([[]] * 6), margin=-1)
+    # the same from a trace file written and read back
+    path = tmp_path / "htmap_trace_45.jsonl"
+    write_trace(path, TRACES)
+    gt = Loops.from_rows([[], [], [], [], [0], []])
+    assert fplc(read_trace(path), IMG2LOC, gt, 0).per_query.tolist() == fplc(TRACES, IMG2LOC, gt, 0).per_query.tolist()
+
+
+def fplc_oracle(traces: list[dict[str, Any]], img2loc: list[int], gt: list[list[int]], m: int,
+                include_active: bool) -> list[int]:
+    """FPLC written out literally: per query, each candidate's members checked against each GT match."""
+    out = []
+    for i, t in enumerate(traces):
+        cands = set(t["llc_ids"])
+        if not include_active:
+            cands.discard(t["active"])
+        bad = 0
+        for loc in cands if t["filter_size"] else ():
+            members = [k for k in range(i) if img2loc[k] == loc]
+            if not any(abs(k - j) <= m for k in members for j in gt[i]):
+                bad += 1
+        out.append(bad)
+    return out
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.data())
+def test_fplc_against_a_literal_oracle(data: st.DataObject) -> None:
+    n = data.draw(st.integers(1, 30))
+    img2loc = data.draw(st.lists(st.integers(0, 5), min_size=n, max_size=n))
+    gt = [sorted(set(data.draw(st.lists(st.integers(0, max(i - 1, 0)), max_size=4)))) if i else [] for i in range(n)]
+    traces = [trace(i, data.draw(st.integers(0, 3)), data.draw(st.integers(0, 5)),
+                    sorted(set(data.draw(st.lists(st.integers(0, 5), max_size=4))))) for i in range(n)]
+    m = data.draw(st.integers(0, 4))
+    include = data.draw(st.booleans())
+    got = fplc(traces, np.array(img2loc), Loops.from_rows(gt), m, include)
+    assert got.per_query.tolist() == fplc_oracle(traces, img2loc, gt, m, include)

@@ -11,12 +11,19 @@ Continuity = share of locations holding fewer than ``t_ci`` images; **lower is b
 fragments). Neither HTMAP.md nor METHODS.md gives the thesis's t_ci, so the default
 :data:`DEFAULT_T_CI` = 5 is this project's choice (a location of fewer than 5 images is a sliver of
 road at any of the sampling distances METHODS.md §2 lists); pass the thesis value when known.
+
+FPLC and distinctiveness (HTMAP.md §4.3, **definitions to confirm against the thesis**): for query i,
+a false-positive location candidate is an LLC candidate location (s_l > t_llc, from the mapper's
+trace) none of whose members (images m < i with ``img2loc[m] == l``) lies within ``margin`` of a GT
+match j of i (|m − j| ≤ margin). The active location, which the mapper always searches, is left out
+by default (``include_active=True`` keeps it). FPLC is reported as the total and the mean per query
+over the queries whose filter was not empty; distinctiveness = 1 / mean FPLC (higher is better).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -182,3 +189,98 @@ def location_stats(img2loc: np.ndarray, loops: Loops, t_ci: int = DEFAULT_T_CI,
             "location_ids": ids.tolist(), "images_per_location": sizes.tolist(), "histogram": size_histogram(sizes, bins),
             "continuity": _json_float(cont), "t_ci": int(t_ci), "continuity_lower_is_better": True,
             "loop_count": loops.count, "images_with_loops": int(np.count_nonzero(np.diff(loops.indptr)))}
+
+
+@dataclass(frozen=True)
+class FPLC:
+    """False-positive location candidates of a run (see the module docstring).
+
+    Attributes:
+        per_query: (N,) int64 false-positive candidates of each image (0 where the filter was empty).
+        queries: (N,) bool, the images counted (non-empty filter).
+        margin: the margin used; include_active: whether the active location could count.
+    """
+
+    per_query: np.ndarray
+    queries: np.ndarray
+    margin: int
+    include_active: bool
+
+    @property
+    def total(self) -> int:
+        return int(self.per_query.sum())
+
+    @property
+    def n_queries(self) -> int:
+        return int(np.count_nonzero(self.queries))
+
+    @property
+    def mean(self) -> float:
+        """Mean FPLC per counted query; NaN without queries."""
+        return self.total / self.n_queries if self.n_queries else math.nan
+
+    @property
+    def distinctiveness(self) -> float:
+        """1 / mean FPLC (inf when no query had a false candidate, NaN without queries)."""
+        m = self.mean
+        return math.nan if math.isnan(m) else (math.inf if m == 0 else 1.0 / m)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: total, queries, mean, distinctiveness (None where NaN or inf), margin, the flag."""
+        d = self.distinctiveness
+        return {"fplc_total": self.total, "fplc_queries": self.n_queries, "fplc_mean": _json_float(self.mean),
+                "distinctiveness": None if math.isinf(d) else _json_float(d),
+                "distinctiveness_infinite": math.isinf(d), "margin": self.margin,
+                "include_active": self.include_active, "definition": "to confirm against the thesis"}
+
+
+def fplc(traces: Sequence[Mapping[str, Any]], img2loc: np.ndarray, gt: Loops, margin: int = DEFAULT_MARGIN,
+         include_active: bool = False) -> FPLC:
+    """False-positive location candidates per query (HTMAP.md §4.3), from the mapper's trace.
+
+    Args:
+        traces: one dict per image in image order with the trace keys ``filter_size``, ``active``,
+            ``llc_ids`` and ``llc_sim`` (``MappingResult.traces`` or ``trace.read_trace``).
+        img2loc: (N,) location id per image of the same run.
+        gt: the ground truth over the same N images.
+        margin: a member m matches a GT j of the query when |m − j| <= margin.
+        include_active: also count the always-searched active location (left out by default).
+
+    Raises:
+        ConfError: N differing between the traces, img2loc and the ground truth; a bad margin.
+    """
+    m = _check_margin(margin)
+    loc = check_img2loc(img2loc)
+    n = len(loc)
+    if len(traces) != n or gt.n_images != n:
+        raise ConfError(f"FPLC needs one trace per image: {len(traces)} traces, {n} img2loc entries, "
+                        f"ground truth over {gt.n_images} images")
+    per_query = np.zeros(n, np.int64)
+    queries = np.zeros(n, bool)
+    for i, t in enumerate(traces):
+        if not t["filter_size"]:
+            continue
+        queries[i] = True
+        cands = {int(c) for c in t["llc_ids"]}
+        if not include_active:
+            cands.discard(int(t["active"]))
+        if cands:
+            per_query[i] = len(cands - _matched_locations(loc, gt.row(i), i, m))
+    return FPLC(per_query, queries, m, bool(include_active))
+
+
+def _matched_locations(loc: np.ndarray, gt_row: np.ndarray, i: int, m: int) -> set[int]:
+    """Locations holding an image m' < i within ``m`` of some GT match in ``gt_row``."""
+    if len(gt_row) == 0:
+        return set()
+    # the union of the windows [j − m, j + m] ∩ [0, i) as a mask over their span only (O(span), not O(i))
+    lo = np.clip(np.asarray(gt_row, np.int64) - m, 0, i)
+    hi = np.clip(np.asarray(gt_row, np.int64) + m + 1, 0, i)
+    a, b = int(lo.min()), int(hi.max())
+    if a >= b:
+        return set()
+    cover = np.zeros(b - a + 1, np.int64)
+    np.add.at(cover, lo - a, 1)
+    np.add.at(cover, hi - a, -1)
+    inside = np.cumsum(cover[:-1]) > 0
+    return set(np.unique(loc[a:b][inside]).tolist())

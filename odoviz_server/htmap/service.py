@@ -171,23 +171,31 @@ def compute_overlay(memo: Memo, data_root: Path, folder: str, inliers: int | Non
         PathError (hostile path), NotFoundError, ConfError, or ParseError naming the file: bad tokens,
         empty files, an image count other than K (both numbers named), a ground truth of another length.
     """
-    path = resolve_folder(data_root, folder)
-    result = cached_result(memo, path, inliers)
+    gt = None if not ground_truth else (ground_truth, resolve_in_root(data_root, ground_truth))
+    return overlay_at(memo, resolve_folder(data_root, folder), inliers, sample_index, t_ci=t_ci,
+                      ground_truth=gt, margin=margin)
+
+
+def overlay_at(memo: Memo, folder: Path, inliers: int | None, sample_index: np.ndarray, *,
+               t_ci: int = DEFAULT_T_CI, ground_truth: tuple[str, Path] | None = None,
+               margin: int = DEFAULT_MARGIN) -> OverlayAnswer:
+    """:func:`compute_overlay` of a folder already resolved (e.g. a finished job's result folder);
+    ``ground_truth`` is (its name as shown, its resolved path)."""
+    result = cached_result(memo, folder, inliers)
     index = np.asarray(sample_index, np.int64)
     overlay = build_overlay(result.img2loc, result.loops, sample_index=index, source=result.files[0])
     stats = location_stats(result.img2loc, result.loops, t_ci)
     evaluated = None
-    if ground_truth:
-        evaluated = evaluation(memo, data_root, path, result, ground_truth, margin)
+    if ground_truth is not None:
+        evaluated = evaluation(memo, folder, result, *ground_truth, margin)
     return OverlayAnswer(result, overlay, index, stats, evaluated)
 
 
-def evaluation(memo: Memo, data_root: Path, folder: Path, result: HTMapResult, ground_truth: str,
+def evaluation(memo: Memo, folder: Path, result: HTMapResult, ground_truth: str, gt_path: Path,
                margin: int) -> dict[str, Any]:
     """Precision and recall of ``result`` (HTMAP.md §4.2) and recall at 100 % precision over every
     loadable run of ``folder`` of the same length (the t_inliers sweep); runs that cannot be read or
     cover another image count are listed in ``sweep_skipped`` with the reason."""
-    gt_path = resolve_in_root(data_root, ground_truth)
     gt = cached_ground_truth(memo, gt_path)
     if gt.n_images != result.n_images:
         raise ParseError(gt_path, f"the ground truth covers {gt.n_images} images but the HTMap result "

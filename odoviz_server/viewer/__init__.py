@@ -24,9 +24,10 @@ def mount_viewer(app: FastAPI) -> ViewerHub:
     settings = state.settings
     tiles = None if settings.tile_url is None else TileSource(settings.tile_url, settings.state_dir / "tiles")
     context = ViewerContext(store=state.store, registry=state.registry, data_root=settings.data_root,
-                            memo=state.memo, tiles=tiles, tile_attribution=settings.tile_attribution)
+                            memo=state.memo, tiles=tiles, tile_attribution=settings.tile_attribution,
+                            jobs=getattr(state, "jobs", None))
     hub = ViewerHub(context)
     state.viewer = hub
     add_viewer_routes(app, hub)
-    app.router.add_event_handler("shutdown", hub.stop)
+    app.state.on_shutdown.append(hub.stop)
     return hub

@@ -39,6 +39,12 @@ class PanelContext:
         notify: ``notify(title, message)`` shows a notification in the tab.
         download: ``download(file name, bytes)`` sends a file to the tab.
         lock: the session's lock (re-entrant); hold it when reading ``layers()`` from your own thread.
+        load: ``load(data-root path, parser or None)`` loads and draws a trajectory as the Data folder
+            does (it becomes the active one); returns its layer, or None (the error is shown).
+        activate: ``activate(label)`` makes a loaded trajectory the active one.
+        resample: ``resample(every_m, every_deg)`` samples the active trajectory as the Sampling
+            folder does.
+        jobs: the app's job runner (``odoviz_server.jobs.JobRunner``), or None where there is none.
     """
 
     gui: Any
@@ -50,6 +56,10 @@ class PanelContext:
     notify: Callable[[str, str], object]
     download: Callable[[str, bytes], object]
     lock: Any
+    load: Callable[[str, str | None], TrajectoryLayer | None] = lambda relative, parser: None
+    activate: Callable[[str], None] = lambda label: None
+    resample: Callable[[float, float], None] = lambda every_m, every_deg: None
+    jobs: Any = None
 
 
 class ViewerPanel(Protocol):

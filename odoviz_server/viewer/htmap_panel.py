@@ -7,6 +7,11 @@ top) and each loop as a segment between its two sampled poses. Time on z and off
 (:meth:`HTMapPanel.redraw`); removing the layer, or resampling it to another count, clears them.
 The maths and the file reading are ``odoviz_server.htmap`` (through ``htmap/service.py``, as the API
 uses them); errors go to the folder's markdown, never into viser.
+
+*Source* picks where the result comes from: the *Results folder* of the data root, or a finished
+``htmap`` job of this server (its result folder); a job's result is shown on the trajectory it was
+computed for, loaded and sampled as the job sampled it when needed. Where the server offers the
+``htmap`` job kind, the *Run HTMap* sub-folder (``htmap_run.py``) starts such jobs.
 """
 
 from __future__ import annotations
@@ -27,15 +32,19 @@ from odoviz_server.htmap.service import (
     compute_overlay,
     discover_folders,
     list_sets,
+    overlay_at,
     resolve_folder,
 )
+from odoviz_server.paths import resolve_in_root
 from odoviz_server.viewer.extensions import PanelContext
+from odoviz_server.viewer.htmap_run import HTMapRun, offers_htmap
 from odoviz_server.viewer.layers import TrajectoryLayer
 
 logger = logging.getLogger(__name__)
 
 NODE = "/plugins/htmap_overlay"
 NONE = "(none)"
+FOLDER = "(results folder)"
 #: The location points are this much larger than the trajectory's points.
 POINT_SCALE = 1.8
 #: Pixel size of the histogram picture of images per location.
@@ -54,7 +63,11 @@ class HTMapPanel:
         self._cloud: Any = None
         self._lines: Any = None
         first = _first_folder(context)
+        self._jobs: dict[str, Any] = {}  # Source label -> finished job record
+        self.run: HTMapRun | None = None
         with gui.add_folder("HTMap"):
+            self.source = gui.add_dropdown("Source", (FOLDER,), initial_value=FOLDER,
+                                           hint="the results folder below, or a finished HTMap job")
             self.folder = gui.add_text("Results folder", initial_value=first,
                                        hint="data-root folder holding htmap_img2loc_N.txt")
             self.result = gui.add_dropdown("Result", options=(NONE,), initial_value=NONE,
@@ -69,27 +82,48 @@ class HTMapPanel:
             self.clear_button = gui.add_button("Clear")
             self.status = gui.add_markdown(READY)
             self.histogram = gui.add_image(histogram_image([]), label="Images per location", visible=False)
+            if offers_htmap(context):
+                self.run = HTMapRun(context, lambda: str(self.ground_truth.value), self._job_done)
+        self.source.on_update(lambda _: self._guarded(self.refresh_results))
         self.folder.on_update(lambda _: self._guarded(self.refresh_results))
         self.show_button.on_click(lambda _: self._guarded(self.show))
         self.clear_button.on_click(lambda _: self._guarded(lambda: self.clear(READY)))
+        self.refresh_jobs()
         self.refresh_results()
 
     # -- actions ---------------------------------------------------------------------------------
+    def refresh_jobs(self, chosen: str | None = None) -> None:
+        """Offer the server's finished ``htmap`` jobs in *Source* (``chosen``: a job id to pick)."""
+        jobs = self.context.jobs
+        records = [] if jobs is None else jobs.list(status=("succeeded",), kind="htmap", limit=50)
+        self._jobs = {job_label(r): r for r in records}
+        options = (FOLDER, *self._jobs)
+        self.source.options = options
+        pick = next((label for label, r in self._jobs.items() if r.id == chosen), None)
+        if pick is not None:
+            self.source.value = pick
+        elif self.source.value not in options:
+            self.source.value = FOLDER
+
     def refresh_results(self) -> None:
-        """Offer the inliers N of the folder's loadable result sets in *Result*."""
+        """Offer the inliers N of the source's loadable result sets in *Result*."""
         options: tuple[str, ...] = (NONE,)
-        if self.folder.value.strip():
-            try:
-                sets = list_sets(resolve_folder(self.context.data_root, self.folder.value.strip()))
-                options = tuple(str(s["inliers"]) for s in sets if s["loadable"]) or (NONE,)
-            except OdovizError as e:
-                self.status.content = f"HTMap: {self._message(e)}"
+        try:
+            folder = self._folder()
+            if folder is not None:
+                options = tuple(str(s["inliers"]) for s in list_sets(folder) if s["loadable"]) or (NONE,)
+        except OdovizError as e:
+            self.status.content = f"HTMap: {self._message(e)}"
         self.result.options = options
         if self.result.value not in options:
             self.result.value = options[0]
 
     def show(self) -> OverlayAnswer | None:
-        """Overlay the chosen result on the active trajectory; errors go to the markdown."""
+        """Overlay the chosen result on the active trajectory (for a job: on its own trajectory,
+        loaded and sampled as the job did); errors go to the markdown."""
+        job = self._jobs.get(str(self.source.value))
+        if job is not None and not self._prepare_job_trajectory(job):
+            return None
         with self.context.lock:
             layers = self.context.layers()
             layer = layers[0] if layers else None
@@ -168,13 +202,59 @@ class HTMapPanel:
         self.show()
 
     def close(self) -> None:
-        """Nothing runs in the background; the scene nodes go with the client."""
+        """Stop following a running job (the job goes on); the scene nodes go with the client."""
         self.shown = None
+        if self.run is not None:
+            self.run.close()
 
     # -- internals -------------------------------------------------------------------------------
+    def _folder(self) -> Any:
+        """The chosen source's result folder (None when no folder is typed)."""
+        job = self._jobs.get(str(self.source.value))
+        if job is not None:
+            return self.context.jobs.result_dir(job.id)
+        typed = self.folder.value.strip()
+        return resolve_folder(self.context.data_root, typed) if typed else None
+
+    def _job_done(self, record: Any) -> None:
+        """A job of this tab finished: offer it, and show it when it succeeded."""
+        if record.status != "succeeded":
+            return
+        with self.context.lock:
+            self.refresh_jobs(chosen=record.id)
+            self.refresh_results()
+        self.show()
+
+    def _prepare_job_trajectory(self, job: Any) -> bool:
+        """Make the job's trajectory the active one, sampled as the job sampled it (loading it if
+        this tab has not); False (said why) when it cannot be."""
+        summary = job.summary or {}
+        path, parser = summary.get("trajectory"), summary.get("parser")
+        every_m, every_deg = summary.get("every_m"), summary.get("every_deg")
+        if not isinstance(path, str) or not isinstance(every_m, int | float):
+            self.status.content = "HTMap: this job's summary does not name its trajectory and sampling."
+            return False
+        with self.context.lock:
+            layer = next((la for la in self.context.layers()
+                          if str(la.loaded.summary.get("path", la.loaded.path)) == path), None)
+        if layer is None:
+            layer = self.context.load(path, parser)
+            if layer is None:
+                self.status.content = f"HTMap: the job's trajectory `{path}` did not load."
+                return False
+        self.context.activate(layer.label)
+        self.context.resample(float(every_m), math.inf if every_deg is None else float(every_deg))
+        return True
+
     def _compute(self, sampled: np.ndarray) -> OverlayAnswer:
         value = self.result.value
         inliers = None if value == NONE else int(value)
+        job = self._jobs.get(str(self.source.value))
+        if job is not None:
+            gt_name = self.ground_truth.value.strip() or job.inputs.get("ground_truth") or ""
+            gt = (gt_name, resolve_in_root(self.context.data_root, gt_name)) if gt_name else None
+            return overlay_at(self.context.memo, self.context.jobs.result_dir(job.id), inliers, sampled,
+                              t_ci=_whole(self.t_ci.value), ground_truth=gt, margin=_whole(self.margin.value))
         return compute_overlay(self.context.memo, self.context.data_root, self.folder.value.strip(), inliers,
                                sampled, t_ci=_whole(self.t_ci.value), ground_truth=self.ground_truth.value.strip()
                                or None, margin=_whole(self.margin.value))
@@ -199,6 +279,12 @@ class HTMapPanel:
         except Exception:
             logger.exception("HTMap panel failed")
             self.status.content = "HTMap: internal error (see the server log)."
+
+
+def job_label(record: Any) -> str:
+    """How a finished job is offered in *Source*."""
+    summary = record.summary or {}
+    return f"job {record.id[:8]} · {summary.get('trajectory', '?')} · {summary.get('n_images', '?')} images"
 
 
 def _first_folder(context: PanelContext) -> str:

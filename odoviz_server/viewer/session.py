@@ -67,6 +67,7 @@ class ViewerContext:
     memo: Memo
     tiles: TileSource | None = None
     tile_attribution: str | None = None
+    jobs: Any = None
 
 
 class Session:
@@ -251,7 +252,8 @@ class Session:
                                self.context.store, self.context.memo,
                                lambda title, message: client.add_notification(title, message,
                                                                              auto_close_seconds=8.0),
-                               client.send_file_download, self.lock)
+                               client.send_file_download, self.lock, self.load, self.activate, self.resample,
+                               self.context.jobs)
         return start_panels(self.context.registry.viewer_panels, context)
 
     def _tell(self, event: str) -> None:
