@@ -6,8 +6,6 @@ images 126–154 see again what 20–50 saw), so loops are expected there."""
 
 from __future__ import annotations
 
-import contextlib
-import io
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,9 +14,9 @@ from typing import Any
 
 import pytest
 import test_viewer_offsets_panel as stand_in
-import viser
 from fastapi.testclient import TestClient
 from odoviz_server.plugins.htmap_mapper import HTMapKind, mapping_params
+from test_api_jobs import wait_final
 
 from odoviz_server.app import create_app
 from odoviz_server.errors import ConfError
@@ -37,16 +35,6 @@ def client(demo_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterato
     settings = Settings(data_root=demo_root, state_dir=tmp_path_factory.mktemp("htmap-state"), tile_url=None)
     with TestClient(create_app(settings)) as c:
         yield c
-
-
-def wait_final(client: TestClient, job_id: str) -> dict[str, Any]:
-    end = time.monotonic() + DEADLINE_S
-    while time.monotonic() < end:
-        record = client.get(f"/api/jobs/{job_id}").json()
-        if record["status"] not in ("queued", "running"):
-            return record
-        time.sleep(0.1)
-    raise AssertionError(f"job {job_id} did not finish")
 
 
 @pytest.fixture(scope="module")
@@ -112,14 +100,8 @@ def test_cancel_inside_the_pipeline_is_a_cancelled_job(demo_root: Path, tmp_path
 def session(client: TestClient, demo_root: Path) -> Iterator[Session]:
     state = client.app.state  # type: ignore[attr-defined]
     context = ViewerContext(state.store, state.registry, demo_root, state.memo, jobs=state.jobs)
-    with contextlib.redirect_stdout(io.StringIO()):
-        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    session = Session(stand_in.ServerAsClient(server), context)  # type: ignore[arg-type]
-    try:
-        yield session
-    finally:
-        session.close()
-        server.stop()
+    with stand_in.stand_in_session(context) as made:
+        yield made
 
 
 def test_a_finished_job_opens_on_its_trajectory(session: Session, finished: dict[str, Any]) -> None:
@@ -146,9 +128,10 @@ def test_run_from_the_viewer_shows_progress_then_the_result(session: Session) ->
     assert run.run() is None and "load a trajectory" in run.status.content
     layer = session.load(INS)
     assert layer is not None
-    run.t_inliers.value, run.disc_recent.value = 20, 20
+    run.t_inliers.value, run.disc_recent.value, run.t_nn.value = 20, 20, 0.7
     params, inputs = run.submission()
     assert inputs == {"trajectory": INS} and params["every_m"] == layer.every_m
+    assert params["htmap"] == DEMO_HTMAP
     job_id = run.run()
     assert job_id is not None and run.bar.visible
     end = time.monotonic() + DEADLINE_S

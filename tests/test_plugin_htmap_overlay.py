@@ -4,8 +4,6 @@ ground truth, typed 4xx errors that leave the server serving, and its viewer pan
 
 from __future__ import annotations
 
-import contextlib
-import io
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,7 +12,6 @@ import numpy as np
 import pytest
 import scipy.io
 import test_viewer_offsets_panel as stand_in
-import viser
 from fastapi.testclient import TestClient
 
 from odoviz_server.app import create_app
@@ -251,14 +248,8 @@ def real_session(shared_data: Path, tmp_path: Path) -> Iterator[Session]:
     registry = build_registry(use_entry_points=False)
     context = ViewerContext(TrajectoryStore(registry, tmp_path / "cache", data_root=shared_data), registry,
                             shared_data, Memo())
-    with contextlib.redirect_stdout(io.StringIO()):
-        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    session = Session(stand_in.ServerAsClient(server), context)  # type: ignore[arg-type]
-    try:
-        yield session
-    finally:
-        session.close()
-        server.stop()
+    with stand_in.stand_in_session(context) as made:
+        yield made
 
 
 def test_panel_draws_follows_time_on_z_and_clears(real_session: Session, shared_data: Path) -> None:

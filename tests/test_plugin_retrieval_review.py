@@ -4,8 +4,6 @@ viewer panel on the stand-in client of test_viewer_offsets_panel.py."""
 
 from __future__ import annotations
 
-import contextlib
-import io
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,7 +12,6 @@ import cv2
 import numpy as np
 import pytest
 import test_viewer_offsets_panel as stand_in
-import viser
 from fastapi.testclient import TestClient
 from test_images import BLOCKS, block_centres, blocks_rgb, mosaic
 
@@ -272,14 +269,8 @@ def panel_session(tmp_path: Path) -> Iterator[tuple[Session, TestClient]]:
     client = make_client(root, tmp_path / "state")
     app = client.app
     ctx = ViewerContext(app.state.store, app.state.registry, root, app.state.memo)  # type: ignore[attr-defined]
-    with contextlib.redirect_stdout(io.StringIO()):
-        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    session = Session(stand_in.ServerAsClient(server), ctx)  # type: ignore[arg-type]
-    try:
+    with stand_in.stand_in_session(ctx) as session:
         yield session, client
-    finally:
-        session.close()
-        server.stop()
 
 
 def test_panel_draws_anchor_and_top_k_following_time_on_z(panel_session: tuple[Session, TestClient]) -> None:

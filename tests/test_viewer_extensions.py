@@ -3,14 +3,11 @@ hears of loads, time-on-z changes and the tab closing; a failing plugin panel le
 
 from __future__ import annotations
 
-import contextlib
-import io
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import test_viewer_offsets_panel as stand_in
-import viser
 
 from odoviz_server.errors import PluginError
 from odoviz_server.registry import Registry, build_registry
@@ -45,16 +42,10 @@ def plugin_session(tmp_path: Path, context: ViewerContext) -> Iterator[tuple[Ses
     (tmp_path / "recorder.py").write_text(PLUGIN)
     (tmp_path / "broken.py").write_text(BROKEN)
     registry = build_registry([tmp_path], use_entry_points=False)
-    with contextlib.redirect_stdout(io.StringIO()):
-        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     ctx = ViewerContext(context.store, registry, context.data_root, context.memo)
-    session = Session(stand_in.ServerAsClient(server), ctx)  # type: ignore[arg-type]
-    try:
+    with stand_in.stand_in_session(ctx) as session:
         panel = session.plugin_panels["recorder"]
         yield session, type(panel).__init__.__globals__["EVENTS"]  # the plugin file's own list
-    finally:
-        session.close()
-        server.stop()
 
 
 context = stand_in.context

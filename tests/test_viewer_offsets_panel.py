@@ -60,8 +60,9 @@ def context(tmp_path_factory: pytest.TempPathFactory) -> ViewerContext:
     return ViewerContext(TrajectoryStore(registry, root.parent / "cache"), registry, root, Memo())
 
 
-@pytest.fixture()
-def session(context: ViewerContext) -> Iterator[Session]:
+@contextlib.contextmanager
+def stand_in_session(context: ViewerContext) -> Iterator[Session]:
+    """A Session on a fresh viser server's GUI and scene (no browser); closed and stopped after."""
     with contextlib.redirect_stdout(io.StringIO()):
         server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     session = Session(ServerAsClient(server), context)  # type: ignore[arg-type]
@@ -70,6 +71,12 @@ def session(context: ViewerContext) -> Iterator[Session]:
     finally:
         session.close()
         server.stop()
+
+
+@pytest.fixture()
+def session(context: ViewerContext) -> Iterator[Session]:
+    with stand_in_session(context) as made:
+        yield made
 
 
 def view_xy(layer: TrajectoryLayer, session: Session, offsets: ViewOffsets) -> tuple[np.ndarray, np.ndarray]:

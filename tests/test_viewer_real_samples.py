@@ -6,15 +6,12 @@ test_viewer_offsets_panel.py replaces the browser; tests/browser covers the same
 
 from __future__ import annotations
 
-import contextlib
-import io
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import test_viewer_offsets_panel as stand_in
-import viser
 from tile_server import serve_tiles
 
 from odoviz_server.memo import Memo
@@ -51,14 +48,8 @@ def real_context(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) ->
 
 @pytest.fixture()
 def real_session(real_context: ViewerContext) -> Iterator[Session]:
-    with contextlib.redirect_stdout(io.StringIO()):
-        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    session = Session(stand_in.ServerAsClient(server), real_context)  # type: ignore[arg-type]
-    try:
-        yield session
-    finally:
-        session.close()
-        server.stop()
+    with stand_in.stand_in_session(real_context) as made:
+        yield made
 
 
 @pytest.mark.parametrize("relative", sorted(SAMPLES))

@@ -62,6 +62,9 @@ class HTMapRun:
                                             hint="a loop needs more inliers than this")
             self.disc_recent = gui.add_number("disc_recent", initial_value=300, min=1, step=1,
                                               hint="the most recent images kept out of the loop search")
+            self.t_nn = gui.add_number("t_nn", initial_value=0.2, min=0.0, step=0.05,
+                                       hint="a new location starts when the image is farther than this "
+                                            "from the current one's descriptor")
             self.run_button = gui.add_button("Run on active trajectory")
             self.bar = gui.add_progress_bar(0.0, visible=False)
             self.status = gui.add_markdown("Runs HTMap as a server job on the active trajectory's sampled images.")
@@ -88,7 +91,8 @@ class HTMapRun:
         params: dict[str, Any] = {
             "parser": parser, "every_m": every_m, "every_deg": "inf" if math.isinf(every_deg) else every_deg,
             "descriptor": self.descriptor.value, "verification": bool(self.verification.value),
-            "htmap": {"t_inliers": _whole(self.t_inliers.value), "disc_recent": _whole(self.disc_recent.value)}}
+            "htmap": {"t_inliers": _whole(self.t_inliers.value), "disc_recent": _whole(self.disc_recent.value),
+                      "t_nn": float(self.t_nn.value)}}
         inputs = {"trajectory": path}
         if self.descriptor.value == "precomputed":
             if not self.descriptor_file.value.strip():

@@ -4,6 +4,7 @@ red -> orange trajectory never has) and draws the loop closures as red segments;
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 import cv2
@@ -57,3 +58,22 @@ def test_real_result_on_the_real_run(open_real_viewer: Any) -> None:
     assert "84" in text and "21" in text  # locations, loops
     page.get_by_role("button", name="Clear", exact=True).click()
     wait_for_pixels(page, lambda im: palette_hues_seen(im) == 0)
+
+
+def test_run_htmap_from_the_viewer(open_viewer: Any) -> None:
+    """On the demo (rendered images): Run HTMap starts a server job, its progress bar and status
+    follow it, and the finished result is shown on the trajectory in location colours."""
+    from viewer_ui import INS, set_number
+
+    page = open_viewer()
+    load(page, INS)
+    wait_for_pixels(page, lambda im: hues(im)[1].sum() > 200)
+    page.get_by_text("Run HTMap", exact=True).click()  # the sub-folder starts closed
+    for label, value in (("t_inliers", 20), ("disc_recent", 20), ("t_nn", 0.7)):
+        set_number(page, label, value)
+    page.get_by_role("button", name="Run on active trajectory", exact=True).click()
+    page.get_by_text(re.compile(r"^Job \w{8} (queued|running)")).wait_for()
+    page.get_by_text(re.compile(r"^Job \w{8} succeeded")).wait_for(timeout=90_000)
+    page.get_by_text("Inliers 20").wait_for()
+    shown = wait_for_pixels(page, lambda im: palette_hues_seen(im) >= 3)
+    assert palette_hues_seen(shown) >= 3
