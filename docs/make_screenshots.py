@@ -1,8 +1,9 @@
 """Write the screenshots in docs/screenshots/ from a real server on the demo (Chromium + SwiftShader).
 
-    python docs/make_screenshots.py [DEMO_DIR]
+    python docs/make_screenshots.py [DEMO_DIR [REAL_DIR]]
 
-DEMO_DIR defaults to a fresh demo in a temporary folder (about 15 s to generate).
+DEMO_DIR defaults to a fresh demo in a temporary folder (about 15 s to generate); REAL_DIR (default
+../shared/data when it exists) gives the review page and the HTMap overlay on the real samples.
 """
 
 from __future__ import annotations
@@ -64,6 +65,8 @@ def main() -> None:
     from odoviz_server.demo import generate
 
     root = Path(sys.argv[1]) if len(sys.argv) > 1 else generate(Path(tempfile.mkdtemp()) / "demo", images=True)
+    shared = HERE.parent.parent / "shared" / "data"
+    real = Path(sys.argv[2]) if len(sys.argv) > 2 else (shared if shared.is_dir() else None)
     proc, base = serve(root)
     out = HERE / "screenshots"
     try:
@@ -97,11 +100,41 @@ def main() -> None:
             page.get_by_role("button", name="Top view").click()
             settle(page, 3)
             page.screenshot(path=str(out / "viewer_matches_top_view.png"))
+            if real is not None:
+                real_shots(browser, real, out)
             browser.close()
     finally:
         proc.terminate()
         proc.wait(timeout=10)
     print(f"wrote {sorted(p.name for p in out.glob('*.png'))}")
+
+
+def real_shots(browser, real: Path, out: Path) -> None:  # type: ignore[no-untyped-def]
+    """The review page on the real embeddings, and the real HTMap result on the real night run."""
+    proc, base = serve(real)
+    try:
+        page = browser.new_context(viewport={"width": 1400, "height": 900}).new_page()
+        page.set_default_timeout(30_000)
+        page.goto(f"{base}/static/review.html")
+        page.get_by_text("7 epochs, B = 100").wait_for()
+        for key in ("ArrowDown", "ArrowDown", "ArrowRight"):
+            page.keyboard.press(key)
+        settle(page)
+        page.screenshot(path=str(out / "review_page.png"))
+        page = browser.new_context(viewport={"width": 1200, "height": 800}).new_page()
+        page.set_default_timeout(30_000)
+        page.goto(f"{base}/viewer/")
+        page.get_by_text("Loaded: none").wait_for()
+        dismiss_toast(page)
+        load(page, "oxford_robotcar/2014-12-10-18-10-50/gps/ins.csv")
+        page.get_by_role("button", name="Show on active trajectory", exact=True).click()
+        page.get_by_text("Inliers 45").wait_for()
+        set_number(page, "Rate", 0.2)  # time on z: the loop lines join a pass to a later one above it
+        settle(page, 3)
+        page.screenshot(path=str(out / "viewer_htmap_overlay.png"))
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
 
 
 if __name__ == "__main__":
