@@ -31,8 +31,8 @@ def test_knn2_is_exact_with_first_index_on_ties() -> None:
     np.testing.assert_array_equal(idx, order)
     np.testing.assert_array_equal(dist, np.take_along_axis(full, order, axis=1))
     assert idx[0].tolist() == [3, 7] and dist[0].tolist() == [0, 0]
-    with pytest.raises(ConfError):
-        knn2_hamming(q, t[:1])
+    one_idx, _ = knn2_hamming(q, t[:1])  # one train row: no second neighbour
+    assert (one_idx[:, 0] == 0).all() and (one_idx[:, 1] == -1).all()
     with pytest.raises(ConfError):
         knn2_hamming(q[:, :16], t)
 

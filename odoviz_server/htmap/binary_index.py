@@ -16,49 +16,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from odoviz_server.errors import ConfError
 from odoviz_server.htmap.records import LOCAL_DESCRIPTOR_BYTES
+from odoviz_server.htmap.verify import knn2_hamming  # the one exact Hamming kNN (cv2.batchDistance)
 
 #: ``knn2(query (Q,32) uint8, train (T,32) uint8) -> (indices (Q,2) int, distances (Q,2) int)``, exact.
 Knn2 = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
-
-_CHUNK_BYTES = 1 << 25
-
-
-def knn2_hamming(query: np.ndarray, train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact Hamming kNN, k = 2, numpy only (XOR of 4×uint64 views + ``bitwise_count``, chunked).
-
-    Args:
-        query: (Q, 32) uint8; train: (T, 32) uint8 with T ≥ 2.
-    Returns:
-        (Q, 2) int64 train indices and (Q, 2) int64 distances in bits, nearest first; ties go to the
-        lower train index.
-    """
-    q, t = _u64(query), _u64(train)
-    if len(t) < 2:
-        raise ConfError(f"kNN with k = 2 needs at least 2 train descriptors, got {len(t)}")
-    idx = np.zeros((len(q), 2), np.int64)
-    dist = np.zeros((len(q), 2), np.int64)
-    rows = max(1, _CHUNK_BYTES // (8 * t.size))
-    ar = np.arange(rows)
-    for a in range(0, len(q), rows):
-        d = np.bitwise_count(q[a:a + rows, None, :] ^ t[None, :, :]).sum(axis=2, dtype=np.int64)
-        r = ar[:len(d)]
-        i1 = np.argmin(d, axis=1)
-        d1 = d[r, i1]
-        d[r, i1] = 1 << 20  # exclude the nearest to find the second
-        i2 = np.argmin(d, axis=1)
-        idx[a:a + len(d)] = np.stack([i1, i2], axis=1)
-        dist[a:a + len(d)] = np.stack([d1, d[r, i2]], axis=1)
-    return idx, dist
-
-
-def _u64(a: np.ndarray) -> np.ndarray:
-    a = np.ascontiguousarray(a, np.uint8)
-    if a.ndim != 2 or a.shape[1] != LOCAL_DESCRIPTOR_BYTES:
-        raise ConfError(f"binary descriptors must be (K, {LOCAL_DESCRIPTOR_BYTES}) uint8, got {a.shape}")
-    return a.view(np.uint64)
-
 
 def ratio_matches(query: np.ndarray, train: np.ndarray, ratio: float, knn2: Knn2) -> tuple[np.ndarray, ...]:
     """Query rows whose nearest train row passes ``d1 < ratio·d2`` (strict; the location search rule).
