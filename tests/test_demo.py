@@ -497,3 +497,22 @@ def test_registered_parsers_load_the_demo(parser: str, root: Path, runs: list[Pa
         camera = trajectory.cameras[0]
         image = instance.image_path(trajectory, len(trajectory) // 2, camera)
         assert image is not None and image.is_file(), (path, camera, image)
+
+
+def test_retrieval_example_reads_and_improves_with_the_epochs(demo_root: Path) -> None:
+    """The review page's demo input: the readers accept it, its images are the demo's rendered
+    stereo frames of all three traversals, and the later epochs retrieve better."""
+    from odoviz_server.metrics import epoch_metrics
+    from odoviz_server.retrieval import check_epoch_images, find_epochs, load_epoch, load_image_index
+
+    folder = demo_root / "retrieval"
+    index = load_image_index(folder / "data.json")
+    assert len(index) == 8 and all((demo_root / p).is_file() for paths in index.values() for p in paths)
+    assert {p.split("/")[1] for paths in index.values() for p in paths} == \
+        {p.name for p in (demo_root / "oxford_robotcar").iterdir()}
+    epochs = [load_epoch(p) for p in find_epochs(folder)]
+    assert [e.epoch for e in epochs] == [10, 100, 400]
+    for e in epochs:
+        check_epoch_images(e, index)
+    recall_at_1 = [epoch_metrics(e, 5)["recall_at_k"][0] for e in epochs]
+    assert recall_at_1 == sorted(recall_at_1) and recall_at_1[0] < recall_at_1[-1]

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from odoviz_server.demo import datasets, pool, robotcar, scenes
+from odoviz_server.demo import datasets, pool, retrieval, robotcar, scenes
 from odoviz_server.demo.datasets import ImageBatch
 from odoviz_server.demo.world import World
 from odoviz_server.errors import PathError
@@ -134,17 +134,21 @@ def write_text_files(root: Path, report: Progress | None = None
     """Write every text file of the demo under ``root`` and the README; return the worlds, the image
     batches still to render, and a summary of the contents."""
     report = report or (lambda fraction, message: None)
-    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(scenes.SEED).spawn(10)]
+    # One stream per part; spawning more children keeps the earlier ones, so adding a part changes
+    # none of the other files.
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(scenes.SEED).spawn(11)]
     report(0.0, "building the worlds")
     oxford = scenes.oxford_scene(rngs[0])
     kitti, new_college, cmu = scenes.kitti_scene(rngs[1]), scenes.new_college_scene(rngs[2]), scenes.cmu_scene(rngs[3])
     worlds: dict[str, World] = {s.world.name: s.world for s in (oxford, kitti, new_college, cmu)}
     batches: list[ImageBatch] = []
     contents: dict[str, Any] = {"oxford_robotcar": {}}
+    runs = []
     for j, trav in enumerate(scenes.TRAVERSALS):
         report(0.02 + 0.04 * j, f"RobotCar traversal {j + 1} of {len(scenes.TRAVERSALS)} ({trav.condition.name})")
         run = robotcar.synthesize_run(oxford, trav, rngs[4 + j])
         robotcar.write_run(root / "oxford_robotcar", run)
+        runs.append(run)
         batches.append(_robotcar_batch(run, trav, seed=100 + j))
         contents["oxford_robotcar"][run.folder] = {
             "condition": trav.condition.name, "ins_rows": len(run.ins["t_us"]), "gps_rows": len(run.gps["t_us"]),
@@ -156,6 +160,7 @@ def write_text_files(root: Path, report: Progress | None = None
         made = part(root, scene, rngs[k], seed=100 + k)
         batches.extend(made)
         contents[name] = {"images": sum(len(b.paths) for b in made)}
+    contents[retrieval.FOLDER] = retrieval.write_retrieval(root, runs, rngs[10])
     (root / "README.txt").write_text(README, encoding="utf-8")
     return worlds, batches, contents
 
@@ -187,6 +192,9 @@ new_college/ImageCollectionCoordinates.txt, new_college/Images/   a walk twice r
     quad, images alternating right/left; the last rows have no position (NaN NaN).
 cmu_seasons/slice2/model.nvm, cmu_seasons/slice2/images/   an NVM_V3 model: two cameras at
     +-45 degrees every 3 m and the landmarks they see as a coloured point cloud.
+retrieval/data.json, retrieval/distances_<epoch>.npz   a top-k review example in OdoViz's format:
+    8 places on the RobotCar route seen by all three traversals, 40 batch slots, 3 "epochs" of
+    synthetic embeddings that separate the places better as they go (open /static/review.html).
 
 demo.json records the generator version and seed; delete this folder to regenerate it.
 """

@@ -86,3 +86,20 @@ def test_failures_filter_and_twins(open_real_page: Any) -> None:
     page.locator("#twins").uncheck()
     page.wait_for_function("document.getElementById('shown').textContent.includes('twins dropped')")
     assert page.locator("#anchors tbody tr").count() >= rows
+
+
+def test_demo_example_shows_real_pictures(browser: Any, viewer_url: str) -> None:
+    """On the embedded demo the page finds its retrieval example by itself and shows the rendered
+    stereo frames (demosaiced on the server), not placeholders."""
+    context = browser.new_context(viewport={"width": 1200, "height": 800})
+    try:
+        page = context.new_page()
+        page.set_default_timeout(20_000)
+        page.goto(viewer_url.removesuffix("/viewer/") + "/static/review.html")
+        page.locator("#anchors tbody tr").nth(39).wait_for()  # 8 places x 5 slots
+        page.wait_for_function("document.getElementById('anchor-img').dataset.placeholder === '0'")
+        assert page.locator("#epoch-label").text_content() == "10"
+        width = page.eval_on_selector("#anchor-img", "el => el.naturalWidth")
+        assert width > 0
+    finally:
+        context.close()
