@@ -1,4 +1,4 @@
-"""``odoviz jobs``: kinds, submit, list, show, cancel (docs/jobs.md).
+"""``odoviz jobs``: kinds, submit, list, show, cancel, delete (docs/jobs.md).
 
 Two modes. Without ``--server`` the command works on the state folder's job database directly:
 ``submit`` runs the job in this process's worker pool and waits for it (a progress bar; Ctrl-C
@@ -37,7 +37,7 @@ def add_jobs_commands(sub: Any, common: argparse.ArgumentParser) -> None:
     where.add_argument("--server", default=None, metavar="URL",
                        help="use the HTTP API of a running server, e.g. http://127.0.0.1:8000")
     where.add_argument("--json", action="store_true", help="print JSON")
-    jobs = sub.add_parser("jobs", parents=[common], help="compute jobs: kinds, submit, list, show, cancel")
+    jobs = sub.add_parser("jobs", parents=[common], help="compute jobs: kinds, submit, list, show, cancel, delete")
     jobs.set_defaults(command=lambda args: jobs.print_help())
     jsub = jobs.add_subparsers(title="job commands")
     jsub.add_parser("kinds", parents=[common, where], help="list the job kinds").set_defaults(command=cmd_kinds)
@@ -54,7 +54,8 @@ def add_jobs_commands(sub: Any, common: argparse.ArgumentParser) -> None:
     listing.add_argument("--kind", default=None)
     listing.add_argument("--limit", type=int, default=50)
     listing.set_defaults(command=cmd_list)
-    for name, func, text in (("show", cmd_show, "one job's record"), ("cancel", cmd_cancel, "cancel a job")):
+    for name, func, text in (("show", cmd_show, "one job's record"), ("cancel", cmd_cancel, "cancel a job"),
+                             ("delete", cmd_delete, "forget a finished job and its files")):
         p = jsub.add_parser(name, parents=[common, where], help=text)
         p.add_argument("id")
         p.set_defaults(command=func)
@@ -94,6 +95,9 @@ class LocalJobs:
     def cancel(self, job_id: str) -> dict[str, Any]:
         return self.runner.cancel(job_id).to_dict()
 
+    def delete(self, job_id: str) -> None:
+        self.runner.delete(job_id)
+
     def close(self) -> None:
         self.runner.stop()
 
@@ -122,6 +126,9 @@ class HttpJobs:
     def cancel(self, job_id: str) -> dict[str, Any]:
         return self._call("POST", f"/api/jobs/{urllib.parse.quote(job_id)}/cancel")
 
+    def delete(self, job_id: str) -> None:
+        self._call("DELETE", f"/api/jobs/{urllib.parse.quote(job_id)}")
+
     def close(self) -> None:
         pass
 
@@ -131,7 +138,8 @@ class HttpJobs:
                                          headers={"Content-Type": "application/json"})
         try:
             with urllib.request.urlopen(request, timeout=self.timeout_s) as answer:  # noqa: S310 (user's URL)
-                return orjson.loads(answer.read())
+                body = answer.read()
+                return orjson.loads(body) if body else None  # 204 has no body
         except urllib.error.HTTPError as e:
             try:
                 message = orjson.loads(e.read()).get("message", e.reason)
@@ -248,6 +256,13 @@ def cmd_cancel(args: argparse.Namespace, jobs: Any) -> int:
     if args.json:
         return _print_json(record)
     print(f"job {record['id']}: {record['status']}{' (cancel requested)' if record['cancel_requested'] else ''}")
+    return 0
+
+
+@_with_backend
+def cmd_delete(args: argparse.Namespace, jobs: Any) -> int:
+    jobs.delete(args.id)
+    print(f"job {args.id}: deleted")
     return 0
 
 

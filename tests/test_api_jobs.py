@@ -114,6 +114,25 @@ def test_cancel_and_no_result_for_an_unfinished_job(client):
     assert client.get(f"/api/jobs/{job_id}/result").status_code == 409
 
 
+def test_delete_forgets_a_finished_job_and_its_files(client):
+    running = client.post("/api/jobs", json={"kind": "steps", "params": {"n": 3, "block": True}}).json()["id"]
+    end = time.monotonic() + DEADLINE_S
+    while client.get(f"/api/jobs/{running}").json()["status"] != "running" and time.monotonic() < end:
+        time.sleep(0.02)
+    refused = client.delete(f"/api/jobs/{running}")
+    assert refused.status_code == 409 and "cancel it" in refused.json()["message"]
+    client.post(f"/api/jobs/{running}/cancel")
+    assert wait_final(client, running)["status"] == "cancelled"
+    done = client.post("/api/jobs", json={"kind": "steps", "params": {"n": 1}}).json()["id"]
+    assert wait_final(client, done)["status"] == "succeeded"
+    folder = client.app.state.jobs.job_dir(done)
+    assert (folder / "result").is_dir()
+    assert client.delete(f"/api/jobs/{done}").status_code == 204
+    assert client.get(f"/api/jobs/{done}").status_code == 404 and not folder.exists()
+    assert client.delete(f"/api/jobs/{done}").status_code == 404
+    assert client.delete(f"/api/jobs/{running}").status_code == 204  # cancelled is final too
+
+
 PLUGIN = '''
 from odoviz_server.jobs import JobKind
 

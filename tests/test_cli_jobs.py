@@ -56,6 +56,10 @@ def test_submit_runs_the_job_in_process_then_list_show_and_cancel_see_it(capsys,
     assert code == 0 and "succeeded" in out and f"jobs/{job_id}/result" in out and "kept" in out
     code, out, _ = run(capsys, "jobs", "cancel", job_id, *common)
     assert code == 0 and "succeeded" in out  # finished: unchanged
+    code, out, _ = run(capsys, "jobs", "delete", job_id, *common)
+    assert code == 0 and "deleted" in out and not (tmp_path / "state" / "jobs" / job_id).exists()
+    code, _, err = run(capsys, "jobs", "show", job_id, *common)
+    assert code == 2 and "no job" in err
 
 
 def test_bad_submissions_exit_2_with_the_reason(capsys, tmp_path, demo):
@@ -139,6 +143,10 @@ def test_server_mode_goes_through_the_http_api(capsys, server):
     job_id = err.split()[1]
     code, out, _ = run(capsys, "jobs", "list", "--server", server, "--json")
     assert orjson.loads(out)[0]["id"] == job_id
+    code, out, _ = run(capsys, "jobs", "delete", job_id, "--server", server)
+    assert code == 0 and "deleted" in out
+    code, _, err = run(capsys, "jobs", "delete", job_id, "--server", server)
+    assert code == 2 and "server answered 404" in err
     code, out, _ = run(capsys, "jobs", "submit", "sample", "--server", server, "--input", TRAJECTORY)
     assert code == 0 and len(out.strip()) == 32  # without --wait: just the id
     code, _, err = run(capsys, "jobs", "submit", "sample", "--server", server, "--input", "../x")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field
@@ -71,6 +71,13 @@ def get_job(job_id: str, jobs: JobsDep) -> dict[str, Any]:
 def cancel(job_id: str, jobs: JobsDep) -> dict[str, Any]:
     """Cancel an active job; the record as it is now (a running job turns ``cancelled`` shortly)."""
     return jobs.cancel(job_id).to_dict()
+
+
+@router.delete("/{job_id}", status_code=204)
+def delete(job_id: str, jobs: JobsDep) -> Response:
+    """Forget a finished job and its files (409 JobStateError while it is queued or running)."""
+    jobs.delete(job_id)
+    return Response(status_code=204)
 
 
 @router.get("/{job_id}/result")

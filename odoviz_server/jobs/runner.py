@@ -229,6 +229,19 @@ class JobRunner:
                          error="cancelled (its runner was gone)")
         return store.get(job_id)
 
+    def delete(self, job_id: str) -> None:
+        """Forget a finished job: its record and its folder (result, log) go. Only final jobs can be
+        deleted, so nothing a worker is still writing is pulled from under it.
+
+        Raises:
+            NotFoundError: no such job. JobStateError (409): it is queued or running (cancel it first).
+        """
+        store = self._db()
+        record = store.get(job_id)
+        if record.status not in FINAL or not store.delete(job_id, only_if=FINAL):
+            raise JobStateError(f"job {job_id} is {store.get(job_id).status}: cancel it before deleting it")
+        shutil.rmtree(self.job_dir(job_id), ignore_errors=True)
+
     def wait(self, job_id: str, timeout: float | None = None, on_update: Callable[[JobRecord], None] | None = None,
              poll_s: float = 0.1) -> JobRecord:
         """Poll until the job is final (or ``timeout`` seconds pass); returns the last record seen."""

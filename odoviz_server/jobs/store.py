@@ -181,6 +181,13 @@ class JobStore:
         with self._lock:
             return self._db.execute(sql, (*args, job_id, *states)).rowcount > 0
 
+    def delete(self, job_id: str, only_if: Iterable[str]) -> bool:
+        """Remove the record of ``job_id`` while its status is one of ``only_if``; whether it went."""
+        states = tuple(only_if)
+        with self._lock:
+            return self._db.execute(f"DELETE FROM jobs WHERE id = ? AND status IN ({','.join('?' * len(states))})",
+                                    (job_id, *states)).rowcount > 0
+
     def request_cancel(self, job_id: str) -> JobRecord:
         """Flag an active job for cancellation (its owner acts on it); a finished job is left as it is."""
         record = self.get(job_id)
