@@ -131,7 +131,11 @@ def test_run_from_the_viewer_shows_progress_then_the_result(session: Session) ->
     run.t_inliers.value, run.disc_recent.value, run.t_nn.value = 20, 20, 0.7
     params, inputs = run.submission()
     assert inputs == {"trajectory": INS} and params["every_m"] == layer.every_m
-    assert params["htmap"] == DEMO_HTMAP
+    assert params["htmap"] == DEMO_HTMAP and run.warning == ""
+    run.disc_recent.value = 300
+    run.submission()
+    assert "no image can close a loop" in run.warning  # 288 sampled images
+    run.disc_recent.value = 20
     job_id = run.run()
     assert job_id is not None and run.bar.visible
     end = time.monotonic() + DEADLINE_S

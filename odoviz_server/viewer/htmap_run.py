@@ -49,6 +49,7 @@ class HTMapRun:
                  on_done: Callable[[Any], None]) -> None:
         self.context, self.ground_truth, self.on_done = context, ground_truth, on_done
         self.job_id: str | None = None
+        self.warning = ""
         self._stop = threading.Event()
         gui = context.gui
         with gui.add_folder("Run HTMap", expand_by_default=False):
@@ -86,7 +87,7 @@ class HTMapRun:
                 raise ConfError("load a trajectory first")
             layer = layers[0]
             path = str(layer.loaded.summary.get("path", layer.loaded.path))
-            every_m, every_deg = layer.every_m, layer.every_deg
+            every_m, every_deg, n_images = layer.every_m, layer.every_deg, len(layer.sampled)
             parser = layer.loaded.parser.name
         params: dict[str, Any] = {
             "parser": parser, "every_m": every_m, "every_deg": "inf" if math.isinf(every_deg) else every_deg,
@@ -100,6 +101,7 @@ class HTMapRun:
             inputs["descriptors"] = self.descriptor_file.value.strip()
         if self.ground_truth().strip():
             inputs["ground_truth"] = self.ground_truth().strip()
+        self.warning = too_short(n_images, _whole(self.disc_recent.value))
         return params, inputs
 
     def run(self) -> str | None:
@@ -115,7 +117,7 @@ class HTMapRun:
             return None
         self.job_id = record.id
         self.bar.value, self.bar.visible, self.cancel_button.visible = 0.0, True, True
-        self.status.content = f"Job `{record.id[:8]}` queued."
+        self.status.content = f"Job `{record.id[:8]}` queued.{self.warning}"
         threading.Thread(target=self._follow, args=(record.id,), name="odoviz-htmap-job", daemon=True).start()
         return str(record.id)
 
@@ -154,6 +156,14 @@ class HTMapRun:
         except Exception:
             logger.exception("Run HTMap failed")
             self.status.content = "Run HTMap: internal error (see the server log)."
+
+
+def too_short(n_images: int, disc_recent: int) -> str:
+    """A note when no loop can be found: HTMap never searches the last ``disc_recent`` images."""
+    if n_images > disc_recent:
+        return ""
+    return (f" Note: only {n_images} sampled images, not more than disc_recent {disc_recent}: no image can "
+            "close a loop; lower disc_recent (e.g. 20 on the demo).")
 
 
 def _whole(value: float) -> int:
