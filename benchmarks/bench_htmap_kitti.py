@@ -32,6 +32,7 @@ from bench_parse import DEFAULT_DATA, machine  # noqa: E402
 from odoviz_server.htmap.mapper import STAGES  # noqa: E402
 from odoviz_server.htmap.params import LAUNCH_DEFAULTS  # noqa: E402
 from odoviz_server.htmap.pipeline import run_htmap  # noqa: E402
+from odoviz_server.htmap.simulate import kitti_descriptors  # noqa: E402
 
 DIM = 128
 KITTI_SWEEP = [0.1, 0.2, 0.3, 0.5]
@@ -41,13 +42,7 @@ DEMO_RUN = "oxford_robotcar/2014-11-14-12-05-31/gps/ins.csv"
 
 def kitti_npz(data: Path, folder: Path, seed: int = 3) -> tuple[Path, list[Path]]:
     """The simulated descriptors as ``descriptors`` (4541, 128) + ``paths``, and the (absent) image paths."""
-    poses = np.loadtxt(data / "kitti_odometry" / "KITTI_00_gt.txt").reshape(-1, 3, 4)
-    heading = np.arctan2(poses[:, 0, 2], poses[:, 2, 2])
-    x = np.column_stack([poses[:, [0, 2], 3], 10 * np.cos(heading), 10 * np.sin(heading)])
-    rng = np.random.default_rng(seed)
-    freq = rng.normal(size=(4, DIM)) / 12.0
-    g = np.cos(x @ freq + rng.uniform(0, 2 * np.pi, DIM)) * np.sqrt(2.0 / DIM)
-    g += 0.15 / np.sqrt(DIM) * rng.normal(size=g.shape)
+    g = kitti_descriptors(data / "kitti_odometry" / "KITTI_00_gt.txt", DIM, seed)
     names = [f"{i:06d}.png" for i in range(len(g))]
     np.savez(folder / "k00.npz", descriptors=g, paths=np.array(names))
     return folder / "k00.npz", [folder / "image_2" / s for s in names]

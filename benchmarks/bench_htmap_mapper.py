@@ -32,6 +32,7 @@ from odoviz_server.htmap.groundtruth import read_gt_csv  # noqa: E402
 from odoviz_server.htmap.mapper import STAGES, MappingResult, run_mapping  # noqa: E402
 from odoviz_server.htmap.params import LAUNCH_DEFAULTS, HTMapParams  # noqa: E402
 from odoviz_server.htmap.records import ImageRecord  # noqa: E402
+from odoviz_server.htmap.simulate import fourier_features, kitti_descriptors  # noqa: E402
 
 DIM = 128
 
@@ -44,11 +45,7 @@ def l2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def features(x: np.ndarray, scales: tuple[float, ...], seed: int, noise: float) -> np.ndarray:
     """(N, DIM) random Fourier features of (N, F) inputs (a smooth function of them) plus noise."""
-    rng = np.random.default_rng(seed)
-    freq = rng.normal(size=(x.shape[1], DIM)) / np.asarray(scales)[:, None]
-    phase = rng.uniform(0, 2 * np.pi, DIM)
-    g = np.cos(x @ freq + phase) * np.sqrt(2.0 / DIM)
-    return g + noise / np.sqrt(DIM) * rng.normal(size=g.shape)
+    return fourier_features(x, scales, DIM, seed, noise)
 
 
 def st_lucia_like(n: int = 21_815, step_m: float = 1.0) -> np.ndarray:
@@ -103,12 +100,7 @@ def bench_growth(runs: int, sizes: list[int]) -> None:
 
 
 def kitti_records(data: Path) -> list[ImageRecord]:
-    poses = np.loadtxt(data / "kitti_odometry" / "KITTI_00_gt.txt").reshape(-1, 3, 4)
-    xz = poses[:, [0, 2], 3]  # camera frame: x right, z forward; the ground plane is x-z
-    heading = np.arctan2(poses[:, 0, 2], poses[:, 2, 2])
-    # heading enters as a point on a circle of radius 10 (a turn of 90° moves it ~14 "metres")
-    x = np.column_stack([xz, 10 * np.cos(heading), 10 * np.sin(heading)])
-    return records(features(x, (12.0, 12.0, 12.0, 12.0), seed=3, noise=0.15))
+    return records(kitti_descriptors(data / "kitti_odometry" / "KITTI_00_gt.txt", DIM))
 
 
 def bench_kitti(data: Path, quick: bool) -> None:

@@ -27,6 +27,7 @@ import numpy as np
 
 from odoviz_server.descriptors import Descriptors, load_descriptors
 from odoviz_server.errors import ConfError, NotFoundError, ParseError, PathError
+from odoviz_server.folders import find_folders
 from odoviz_server.memo import Memo
 from odoviz_server.metrics import descriptor_metrics, epoch_metrics
 from odoviz_server.npyfiles import open_npy, read_member
@@ -54,34 +55,22 @@ MAP_POINTS = 5_000
 
 # -- discovery ------------------------------------------------------------------------------------
 def discover(root: Path, max_depth: int = DISCOVER_DEPTH, budget_s: float = DISCOVER_SECONDS) -> dict[str, Any]:
-    """Folders under ``root`` holding ``distances_*.npz``, breadth first, at most ``max_depth`` deep.
-
-    Hidden folders and symlinks are skipped; the walk stops after ``budget_s`` seconds.
+    """Folders under ``root`` holding ``distances_*.npz`` (:func:`~odoviz_server.folders.find_folders`:
+    breadth first, at most ``max_depth`` deep, hidden folders and symlinks skipped, ``budget_s`` seconds).
 
     Returns:
         ``{"folders": [{"folder" (data-root relative), "epoch_files", "has_data_json"}], "truncated"}``.
     """
-    deadline = time.monotonic() + budget_s
-    found: list[dict[str, Any]] = []
-    level, truncated = [Path(root)], False
-    for _ in range(max_depth + 1):
-        below: list[Path] = []
-        for folder in level:
-            if time.monotonic() > deadline:
-                return {"folders": found, "truncated": True}
-            try:
-                entries = sorted(os.scandir(folder), key=lambda e: e.name)
-            except OSError:
-                continue
-            npz = [e for e in entries if e.name.startswith("distances_") and e.name.endswith(".npz")]
-            if npz:
-                found.append({"folder": relative_to_root(root, folder), "epoch_files": len(npz),
-                              "has_data_json": any(e.name == "data.json" for e in entries)})
-            below += [Path(e.path) for e in entries
-                      if not e.name.startswith(".") and e.is_dir(follow_symlinks=False)]
-        level = below
-    truncated = bool(level)
-    return {"folders": found, "truncated": truncated}
+    found, truncated = find_folders(root, lambda entries: any(_is_epoch_file(e) for e in entries),
+                                    max_depth=max_depth, budget_s=budget_s)
+    return {"folders": [{"folder": relative_to_root(root, f.path),
+                         "epoch_files": sum(_is_epoch_file(e) for e in f.entries),
+                         "has_data_json": any(e.name == "data.json" for e in f.entries)} for f in found],
+            "truncated": truncated}
+
+
+def _is_epoch_file(entry: os.DirEntry[str]) -> bool:
+    return entry.name.startswith("distances_") and entry.name.endswith(".npz")
 
 
 # -- form (a): a folder of epochs -----------------------------------------------------------------

@@ -27,6 +27,7 @@ from odoviz_server.htmap.params import LAUNCH_DEFAULTS
 from odoviz_server.htmap.pipeline import SpilledRecords, run_htmap
 from odoviz_server.htmap.records import ImageRecord
 from odoviz_server.htmap.results import find_result_sets, load_result, read_times
+from odoviz_server.htmap.simulate import kitti_descriptors as simulated_kitti
 from odoviz_server.htmap.trace import read_trace
 from odoviz_server.images import pose_image_ref
 from odoviz_server.registry import build_registry
@@ -134,15 +135,8 @@ def test_demo_progress_log_and_runtime(demo_run: dict[str, Any]) -> None:
 
 # -- KITTI 00: simulated descriptors, real trajectory and ground truth -------------------------------
 def kitti_descriptors(shared_data: Path, dim: int = 128, seed: int = 3) -> tuple[np.ndarray, list[str]]:
-    """(4541, dim) random Fourier features of (x, z, 10 cos h, 10 sin h) at scale 12 m, plus noise 0.15/√dim:
-    a smooth function of position and heading h (as benchmarks/bench_htmap_mapper.py builds them)."""
-    poses = np.loadtxt(shared_data / "kitti_odometry" / "KITTI_00_gt.txt").reshape(-1, 3, 4)
-    heading = np.arctan2(poses[:, 0, 2], poses[:, 2, 2])
-    x = np.column_stack([poses[:, [0, 2], 3], 10 * np.cos(heading), 10 * np.sin(heading)])
-    rng = np.random.default_rng(seed)
-    freq = rng.normal(size=(4, dim)) / 12.0
-    g = np.cos(x @ freq + rng.uniform(0, 2 * np.pi, dim)) * np.sqrt(2.0 / dim)
-    g += 0.15 / np.sqrt(dim) * rng.normal(size=g.shape)
+    """(4541, dim) descriptors simulated from the real KITTI 00 poses (htmap/simulate.py), and names."""
+    g = simulated_kitti(shared_data / "kitti_odometry" / "KITTI_00_gt.txt", dim, seed)
     return g, [f"{i:06d}.png" for i in range(len(g))]
 
 

@@ -10,7 +10,6 @@ its count must equal the sampled pose count; the mismatch error names both numbe
 from __future__ import annotations
 
 import os
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from odoviz_server.errors import ConfError, NotFoundError, OdovizError, ParseError
+from odoviz_server.folders import find_folders
 from odoviz_server.htmap.evaluate import (
     DEFAULT_MARGIN,
     DEFAULT_T_CI,
@@ -51,31 +51,16 @@ def resolve_folder(data_root: Path, relative: str) -> Path:
 def discover_folders(data_root: Path, under: str = "", *, max_dirs: int = DISCOVER_MAX_DIRS,
                      max_depth: int = DISCOVER_MAX_DEPTH,
                      max_found: int = DISCOVER_MAX_FOUND) -> tuple[list[str], bool]:
-    """Folders holding an ``htmap_img2loc_<N>.txt``, breadth first from ``under`` (sorted by name at
-    each level), without following symlinked folders or entering hidden ones.
+    """Folders holding an ``htmap_img2loc_<N>.txt`` below the data-root folder ``under``
+    (:func:`~odoviz_server.folders.find_folders`).
 
     Returns:
         (paths relative to the data root, truncated): truncated is True when a bound stopped the search.
     """
-    start = resolve_folder(data_root, under)
-    found: list[str] = []
-    queue: deque[tuple[Path, int]] = deque([(start, 0)])
-    visited = 0
-    while queue:
-        if visited >= max_dirs or len(found) >= max_found:
-            return found, True
-        folder, depth = queue.popleft()
-        visited += 1
-        try:
-            entries = sorted(os.scandir(folder), key=lambda e: e.name)
-        except OSError:
-            continue
-        if any(_is_img2loc(e) for e in entries):
-            found.append(relative_to_root(data_root, folder))
-        if depth < max_depth:
-            queue.extend((Path(e.path), depth + 1) for e in entries
-                         if not e.name.startswith(".") and e.is_dir(follow_symlinks=False))
-    return found, False
+    found, truncated = find_folders(resolve_folder(data_root, under),
+                                    lambda entries: any(_is_img2loc(e) for e in entries),
+                                    max_depth=max_depth, max_dirs=max_dirs, max_found=max_found)
+    return [relative_to_root(data_root, f.path) for f in found], truncated
 
 
 def _is_img2loc(entry: os.DirEntry[str]) -> bool:

@@ -37,7 +37,7 @@ from odoviz_server.htmap.service import (
 )
 from odoviz_server.paths import resolve_in_root
 from odoviz_server.viewer.extensions import PanelContext
-from odoviz_server.viewer.htmap_run import HTMapRun, offers_htmap
+from odoviz_server.viewer.htmap_run import HTMapRun, offers_htmap, whole
 from odoviz_server.viewer.layers import TrajectoryLayer
 
 logger = logging.getLogger(__name__)
@@ -254,10 +254,10 @@ class HTMapPanel:
             gt_name = self.ground_truth.value.strip() or job.inputs.get("ground_truth") or ""
             gt = (gt_name, resolve_in_root(self.context.data_root, gt_name)) if gt_name else None
             return overlay_at(self.context.memo, self.context.jobs.result_dir(job.id), inliers, sampled,
-                              t_ci=_whole(self.t_ci.value), ground_truth=gt, margin=_whole(self.margin.value))
+                              t_ci=whole(self.t_ci.value), ground_truth=gt, margin=whole(self.margin.value))
         return compute_overlay(self.context.memo, self.context.data_root, self.folder.value.strip(), inliers,
-                               sampled, t_ci=_whole(self.t_ci.value), ground_truth=self.ground_truth.value.strip()
-                               or None, margin=_whole(self.margin.value))
+                               sampled, t_ci=whole(self.t_ci.value), ground_truth=self.ground_truth.value.strip()
+                               or None, margin=whole(self.margin.value))
 
     def _show_histogram(self, counts: list[int]) -> None:
         self.histogram.image = histogram_image(counts)
@@ -293,11 +293,6 @@ def _first_folder(context: PanelContext) -> str:
     except OdovizError:
         return ""
     return found[0] if found else ""
-
-
-def _whole(value: float) -> int:
-    """A GUI number as an int (viser numbers arrive as floats)."""
-    return int(round(value)) if math.isfinite(value) else -1
 
 
 def stats_markdown(answer: OverlayAnswer, label: str) -> str:

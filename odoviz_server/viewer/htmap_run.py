@@ -92,7 +92,7 @@ class HTMapRun:
         params: dict[str, Any] = {
             "parser": parser, "every_m": every_m, "every_deg": "inf" if math.isinf(every_deg) else every_deg,
             "descriptor": self.descriptor.value, "verification": bool(self.verification.value),
-            "htmap": {"t_inliers": _whole(self.t_inliers.value), "disc_recent": _whole(self.disc_recent.value),
+            "htmap": {"t_inliers": whole(self.t_inliers.value), "disc_recent": whole(self.disc_recent.value),
                       "t_nn": float(self.t_nn.value)}}
         inputs = {"trajectory": path}
         if self.descriptor.value == "precomputed":
@@ -101,7 +101,7 @@ class HTMapRun:
             inputs["descriptors"] = self.descriptor_file.value.strip()
         if self.ground_truth().strip():
             inputs["ground_truth"] = self.ground_truth().strip()
-        self.warning = too_short(n_images, _whole(self.disc_recent.value))
+        self.warning = too_short(n_images, whole(self.disc_recent.value))
         return params, inputs
 
     def run(self) -> str | None:
@@ -166,5 +166,6 @@ def too_short(n_images: int, disc_recent: int) -> str:
             "close a loop; lower disc_recent (e.g. 20 on the demo).")
 
 
-def _whole(value: float) -> int:
+def whole(value: float) -> int:
+    """A GUI number as an int (viser numbers arrive as floats); -1 for a non-finite one."""
     return int(round(value)) if math.isfinite(value) else -1
