@@ -1,6 +1,6 @@
 """Benchmark the trajectory store: first open (parse + write the cache) vs reopening from the disk cache.
 
-Two RobotCar-sized cases (METHODS.md §2: a 10 km journey has 118,763 INS poses and 35,514 images):
+Two RobotCar-sized cases (docs/methods.md §2: a 10 km journey has 118,763 INS poses and 35,514 images):
     * 118,763 TUM rows (the built-in TUM parser);
     * 35,514 image poses with exact microsecond timestamps, GPS and one camera of image names.
 Each reopen uses a fresh TrajectoryStore on the same cache folder (as a restarted server would), so
@@ -22,13 +22,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from odoviz_server.parsers.tum import TumParser
 
-from odoviz_server.columns import pose_columns, to_json
-from odoviz_server.parser import Progress, no_progress
+from odoviz_server.model.columns import pose_columns, to_json
+from odoviz_server.model.parser_base import Progress, no_progress
+from odoviz_server.model.trajectory import Trajectory
+from odoviz_server.model.trajectory_store import TrajectoryStore
+from odoviz_server.parsers.tum import TumParser
 from odoviz_server.registry import Registry, build_registry
-from odoviz_server.store import TrajectoryStore
-from odoviz_server.trajectory import Trajectory
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_parse import machine  # noqa: E402

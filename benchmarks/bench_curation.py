@@ -1,6 +1,6 @@
 """Curation benchmark: adaptive sampling (Algorithm 1) and pose matching (Eq. 3.1) at full size.
 
-The full-size run (METHODS.md §2: a 10 km RobotCar journey with 35,514 stereo images at 16 Hz) is
+The full-size run (docs/methods.md §2: a 10 km RobotCar journey with 35,514 stereo images at 16 Hz) is
 the real 2014-12-10-18-10-50 INS (parsed with ``robotcar_ins``) interpolated at 35,514 timestamps,
 16 Hz from its start. The second traversal drives the same route at a varying speed (±20 %), 1 m
 off to the side with a slow lateral wander of about 1 m and 2° of heading noise, again with 35,514 poses.
@@ -27,11 +27,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_parse import DEFAULT_DATA, machine, time_it  # noqa: E402
 
-from odoviz_server.geo import enu_to_lla, lla_to_enu  # noqa: E402
-from odoviz_server.matching import MatchParams, match_poses  # noqa: E402
+from odoviz_server.curation.matching import MatchParams, match_poses  # noqa: E402
+from odoviz_server.curation.sampling import adaptive_sample, sample_steps, steps_of  # noqa: E402
+from odoviz_server.model.geo import enu_to_lla, lla_to_enu  # noqa: E402
+from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta  # noqa: E402
 from odoviz_server.registry import build_registry  # noqa: E402
-from odoviz_server.sampling import adaptive_sample, sample_steps, steps_of  # noqa: E402
-from odoviz_server.trajectory import Trajectory, TrajectoryMeta  # noqa: E402
 
 SAMPLE_RUN = "oxford_robotcar/2014-12-10-18-10-50/gps/ins.csv"
 IMAGES = 35_514

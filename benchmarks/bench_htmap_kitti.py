@@ -88,11 +88,11 @@ def bench_kitti(data: Path, runs: int) -> None:
 
 
 def demo_frames(root: Path, folder: Path) -> dict[str, Any]:
-    from odoviz_server.curation import sample
-    from odoviz_server.exports import Traversal
-    from odoviz_server.images import pose_image_ref
+    from odoviz_server.curation.exports import Traversal
+    from odoviz_server.curation.pipelines import sample
+    from odoviz_server.model.pose_images import pose_image_ref
+    from odoviz_server.model.trajectory_store import TrajectoryStore
     from odoviz_server.registry import build_registry
-    from odoviz_server.store import TrajectoryStore
 
     store = TrajectoryStore(build_registry(use_entry_points=False), folder / "cache", data_root=root)
     loaded = store.open(root / DEMO_RUN)

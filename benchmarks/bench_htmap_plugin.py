@@ -6,7 +6,7 @@ default of 1 m keeps every pose) and the synthetic run of ``bench_htmap_overlay.
 about 4,300 loops), written as img2loc + sparse + processed loops.
 
 Timed (median, min, max of ``--runs`` calls after one warm-up):
-  * API ``POST /api/plugins/htmap_overlay/overlay`` through FastAPI's TestClient (sampling, overlay,
+  * API ``POST /api/plugins/htmap/overlay`` through FastAPI's TestClient (sampling, overlay,
     statistics, 21,815-pose JSON and its decoding), cold (the files' mtimes bumped before each call, so
     the memo reads them again) and warm (memo hit);
   * the same with a generated ground truth (21,815 rows, each loop's match ±2) read and evaluated;
@@ -42,10 +42,10 @@ from test_viewer_offsets_panel import ServerAsClient  # noqa: E402
 
 from odoviz_server.app import create_app  # noqa: E402
 from odoviz_server.htmap.results import write_results  # noqa: E402
-from odoviz_server.memo import Memo  # noqa: E402
+from odoviz_server.model.memo import Memo  # noqa: E402
+from odoviz_server.model.trajectory_store import TrajectoryStore  # noqa: E402
 from odoviz_server.registry import build_registry  # noqa: E402
 from odoviz_server.settings import Settings  # noqa: E402
-from odoviz_server.store import TrajectoryStore  # noqa: E402
 from odoviz_server.viewer.session import Session, ViewerContext  # noqa: E402
 
 ROUTE = "tum/route.txt"
@@ -99,7 +99,7 @@ def bench_api(root: Path, runs: int) -> None:
 
     def request(**extra: object) -> Callable[[], object]:
         def run() -> object:
-            answer = client.post("/api/plugins/htmap_overlay/overlay", json={**body, **extra})
+            answer = client.post("/api/plugins/htmap/overlay", json={**body, **extra})
             answer.raise_for_status()
             return answer.json()
         return run
@@ -127,7 +127,7 @@ def bench_viewer(root: Path, runs: int) -> None:
     try:
         layer = session.load(ROUTE, "tum")
         assert layer is not None and len(layer.sampled) == N_IMAGES, session.data.status.content
-        panel: Any = session.plugin_panels["htmap_overlay"]
+        panel: Any = session.plugin_panels["htmap"]
         panel.folder.value = RUNS
         panel.refresh_results()
         answer = panel.show()

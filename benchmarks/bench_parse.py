@@ -1,6 +1,6 @@
 """Parse benchmark: a full-size Oxford RobotCar run into image poses, and KITTI 00.
 
-The full-size run (METHODS.md §2: 118,763 INS poses at 50 Hz and 35,514 stereo images at 16 Hz) is
+The full-size run (docs/methods.md §2: 118,763 INS poses at 50 Hz and 35,514 stereo images at 16 Hz) is
 built in a temporary folder from the real 2014-12-10-18-10-50 sample (one INS row per stereo frame):
 its rows are interpolated at 50 Hz (linear, wrap-safe yaw) and written in the native ins.csv format,
 and 35,514 stereo timestamps at 16 Hz with a few dropped frames go into stereo.timestamps.

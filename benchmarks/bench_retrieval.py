@@ -26,9 +26,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_parse import DEFAULT_DATA, machine, report, time_it  # noqa: E402
 
-from odoviz_server.metrics import epoch_metrics  # noqa: E402
-from odoviz_server.retrieval import find_epochs, load_epoch, load_image_index  # noqa: E402
-from odoviz_server.topk import DEFAULT_MAX_BYTES, exact_sq_distances, top_k  # noqa: E402
+from odoviz_server.review.metrics import epoch_metrics  # noqa: E402
+from odoviz_server.review.readers import find_epochs, load_epoch, load_image_index  # noqa: E402
+from odoviz_server.review.topk import DEFAULT_MAX_BYTES, exact_sq_distances, top_k  # noqa: E402
 
 EMBEDDINGS = "oxford_robotcar/odoviz_robotcar_embeddings"
 FULL = (10_000, 100_000, 256)

@@ -115,7 +115,7 @@ def real_shots(browser, real: Path, out: Path) -> None:  # type: ignore[no-untyp
     try:
         page = browser.new_context(viewport={"width": 1400, "height": 900}).new_page()
         page.set_default_timeout(30_000)
-        page.goto(f"{base}/static/review.html")
+        page.goto(f"{base}/plugins/retrieval_review/review.html")
         page.get_by_text("7 epochs, B = 100").wait_for()
         for key in ("ArrowDown", "ArrowDown", "ArrowRight"):
             page.keyboard.press(key)

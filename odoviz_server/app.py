@@ -12,14 +12,22 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from odoviz_server import __version__
-from odoviz_server.api import curation, files, images, jobs, parsers, plugins, trajectories
-from odoviz_server.api.errors import install_error_handlers
+from odoviz_server.api import (
+    curation_routes,
+    file_routes,
+    image_routes,
+    job_routes,
+    parser_routes,
+    plugin_routes,
+    trajectory_routes,
+)
+from odoviz_server.api.error_responses import install_error_handlers
 from odoviz_server.errors import NotFoundError
 from odoviz_server.jobs import JobRunner
-from odoviz_server.memo import Memo
+from odoviz_server.model.memo import Memo
+from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.registry import Registry, build_registry
 from odoviz_server.settings import Settings
-from odoviz_server.store import TrajectoryStore
 from odoviz_server.viewer import mount_viewer
 
 
@@ -47,12 +55,13 @@ def create_app(settings: Settings, registry: Registry | None = None) -> FastAPI:
     #: Called at shutdown, last added first (with a lifespan, Starlette runs no "shutdown" handlers).
     app.state.on_shutdown = []
     # Started on startup (or lazily on first use), stopped on shutdown: see _lifespan.
-    app.state.jobs = JobRunner(settings.state_dir, settings.data_root, registry.job_kinds.values(),
-                               plugin_dirs=settings.plugin_dirs)
+    app.state.jobs = JobRunner(settings, registry.job_kinds.values(), registry_factory=build_registry)
     install_error_handlers(app)
-    for module in (files, parsers, plugins, trajectories, curation, images, jobs):
+    for module in (file_routes, parser_routes, plugin_routes, trajectory_routes, curation_routes, image_routes,
+                   job_routes):
         app.include_router(module.router)
-    plugins.mount_plugin_routers(app, registry)
+    plugin_routes.mount_plugin_routers(app, registry)
+    plugin_routes.mount_plugin_static(app, registry)  # before /static: moved pages redirect
     mount_web_ui(app)
     mount_viewer(app)
     return app

@@ -1,5 +1,5 @@
 """Typed errors. Each carries what a user needs to fix the problem; the HTTP status and the CLI
-exit code of every error are decided in one place each (``api/errors.py`` and ``cli.py``)."""
+exit code of every error are decided in one place each (``api/error_responses.py`` and ``cli/main.py``)."""
 
 from __future__ import annotations
 
@@ -75,3 +75,23 @@ class PluginError(OdovizError):
     """A plugin failed to load, or registered a name that is already taken."""
 
     http_status = 500
+
+
+class MissingExtraError(OdovizError):
+    """A feature needs an optional extra (e.g. PyTorch for training) that is not installed here.
+
+    Args:
+        extra: the extra's name, e.g. ``"train"`` (installed with ``pip install 'odoviz-server[train]'``).
+        what: what needed it, e.g. ``"job kind 'train_descriptor'"``.
+        missing: the module that failed to import, e.g. ``"torch"``.
+    """
+
+    http_status = 501
+
+    def __init__(self, extra: str, what: str, missing: str) -> None:
+        self.extra, self.what, self.missing = extra, what, missing
+        super().__init__(f"{what} needs the optional extra 'odoviz-server[{extra}]' ({missing} is not installed): "
+                         f"pip install 'odoviz-server[{extra}]'")
+
+    def to_dict(self) -> dict[str, object]:
+        return {**super().to_dict(), "extra": self.extra, "missing": self.missing}

@@ -11,9 +11,10 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path, PurePosixPath
+from typing import Any
 from urllib.parse import unquote
 
-from odoviz_server.errors import NotFoundError, PathError
+from odoviz_server.errors import NotFoundError, OdovizError, ParseError, PathError
 
 #: How many layers of percent-encoding are peeled off looking for hidden ``..``, NUL or ``\``.
 MAX_DECODE_LAYERS = 4
@@ -106,3 +107,16 @@ def _exists(path: Path) -> bool:
         return path.exists()
     except (OSError, ValueError):
         return False
+
+
+def error_body(error: OdovizError, data_root: Path) -> dict[str, Any]:
+    """``error.to_dict()`` with server paths replaced by paths relative to ``data_root``."""
+    body = error.to_dict()
+    roots = {str(data_root), str(data_root.resolve())}
+    if isinstance(error, ParseError) and Path(error.file).is_absolute():
+        shown = relative_to_root(data_root, error.file)
+        body["message"] = str(body["message"]).replace(error.file, shown)
+        body["file"] = shown
+    for root in sorted(roots, key=len, reverse=True):
+        body["message"] = str(body["message"]).replace(root.rstrip("/") + "/", "")
+    return body

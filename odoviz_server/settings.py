@@ -24,10 +24,20 @@ OSM_TILES = "https://tile.openstreetmap.org/{z}/{x}/{y}.png"
 OSM_ATTRIBUTION = "(c) OpenStreetMap contributors"
 
 
+DEFAULT_JOB_WORKERS = 2
+#: Each field's environment variable (read only by :func:`settings_from_env`, named in its errors).
+ENV_NAMES = {"data_root": "ODOVIZ_DATA", "state_dir": "ODOVIZ_STATE_DIR", "plugin_dirs": "ODOVIZ_PLUGINS_DIR",
+             "host": "ODOVIZ_HOST", "port": "ODOVIZ_PORT", "tile_url": "ODOVIZ_TILES",
+             "tile_attribution": "ODOVIZ_TILES_ATTRIBUTION", "job_workers": "ODOVIZ_JOB_WORKERS"}
+
+
 def default_state_dir(environ: Mapping[str, str] | None = None) -> Path:
-    """``$ODOVIZ_STATE_DIR`` if set, else ``~/.cache/odoviz-server``."""
-    env = os.environ if environ is None else environ
-    value = env.get("ODOVIZ_STATE_DIR")
+    """``ODOVIZ_STATE_DIR`` of ``environ`` if set there, else ``~/.cache/odoviz-server``.
+
+    Only :func:`settings_from_env` passes an environment; a :class:`Settings` built in code never
+    looks at the process environment (``environ`` None = empty).
+    """
+    value = (environ or {}).get("ODOVIZ_STATE_DIR")
     return Path(value).expanduser() if value else Path.home() / ".cache" / "odoviz-server"
 
 
@@ -43,6 +53,7 @@ class Settings(BaseModel):
         tile_url: XYZ tile URL template for the mini-map (``{z}/{x}/{y}``; http(s):// or file://),
             None for no tiles (the bare track only).
         tile_attribution: text drawn in the mini-map's corner over the tiles, or None.
+        job_workers: how many compute jobs run at once (worker processes of the job runner, >= 1).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -55,6 +66,7 @@ class Settings(BaseModel):
     memory_trajectories: int = Field(default=8, ge=1)
     tile_url: str | None = OSM_TILES
     tile_attribution: str | None = OSM_ATTRIBUTION
+    job_workers: int = Field(default=DEFAULT_JOB_WORKERS, ge=1)
 
     @field_validator("data_root", "state_dir")
     @classmethod
@@ -70,7 +82,9 @@ class Settings(BaseModel):
 def settings_from_env(environ: Mapping[str, str] | None = None, **overrides: Any) -> Settings:
     """Settings from ``ODOVIZ_DATA`` (default: the current folder), ``ODOVIZ_STATE_DIR``,
     ``ODOVIZ_PLUGINS_DIR`` (folders separated by ``os.pathsep``), ``ODOVIZ_HOST``, ``ODOVIZ_PORT``,
-    ``ODOVIZ_TILES`` (a tile URL template, or ``off``) and ``ODOVIZ_TILES_ATTRIBUTION``; keyword ``overrides`` (e.g. the CLI's flags) win over the environment.
+    ``ODOVIZ_TILES`` (a tile URL template, or ``off``), ``ODOVIZ_TILES_ATTRIBUTION`` and
+    ``ODOVIZ_JOB_WORKERS``; keyword ``overrides`` (e.g. the CLI's flags) win over the environment.
+    This is the one place the environment is read (the CLI and the app's entry points call it).
 
     Raises:
         ConfError: for a malformed value, naming the variable.
@@ -82,6 +96,7 @@ def settings_from_env(environ: Mapping[str, str] | None = None, **overrides: Any
         "plugin_dirs": [p for p in env.get("ODOVIZ_PLUGINS_DIR", "").split(os.pathsep) if p],
         "host": env.get("ODOVIZ_HOST") or DEFAULT_HOST,
         "port": env.get("ODOVIZ_PORT") or DEFAULT_PORT,
+        "job_workers": env.get("ODOVIZ_JOB_WORKERS") or DEFAULT_JOB_WORKERS,
     }
     tiles = env.get("ODOVIZ_TILES")
     if tiles is not None:
@@ -93,8 +108,6 @@ def settings_from_env(environ: Mapping[str, str] | None = None, **overrides: Any
     try:
         return Settings(**values)
     except ValidationError as e:
-        names = {"data_root": "ODOVIZ_DATA", "state_dir": "ODOVIZ_STATE_DIR", "plugin_dirs": "ODOVIZ_PLUGINS_DIR",
-                 "host": "ODOVIZ_HOST", "port": "ODOVIZ_PORT", "tile_url": "ODOVIZ_TILES",
-                 "tile_attribution": "ODOVIZ_TILES_ATTRIBUTION"}
-        problems = "; ".join(f"{names.get(str(err['loc'][0]), err['loc'][0])}: {err['msg']}" for err in e.errors())
+        problems = "; ".join(f"{ENV_NAMES.get(str(err['loc'][0]), err['loc'][0])}: {err['msg']}"
+                             for err in e.errors())
         raise ConfError(f"invalid settings: {problems}") from None

@@ -3,7 +3,7 @@ interpolation of INS/GPS records at image times, origin handling, conf checks an
 
 The leading underscore keeps the registry from loading this module as a plugin.
 
-Layout of a run (DATASETS.md): ``<run>/gps/ins.csv``, ``<run>/gps/gps.csv``, ``<run>/vo/vo.csv``,
+Layout of a run (docs/datasets.md): ``<run>/gps/ins.csv``, ``<run>/gps/gps.csv``, ``<run>/vo/vo.csv``,
 ``<run>/stereo.timestamps`` and ``<run>/mono_*.timestamps`` (lines ``<µs> <chunk>``), images under
 ``<run>/stereo/{centre,left,right}/<µs>.png`` and ``<run>/mono_{left,right,rear}/<µs>.png`` (Bayer raw;
 a pre-rectified ``.jpg`` of the same name is used where it exists instead).
@@ -23,12 +23,13 @@ from typing import Any, ClassVar
 import numpy as np
 
 from odoviz_server.errors import ConfError, NotFoundError, ParseError
-from odoviz_server.geo import lla_to_enu
-from odoviz_server.interpolate import Bracket, bracket, heading_at, lerp
-from odoviz_server.parser import Offsets, Parser, Progress, SamplingDefaults
-from odoviz_server.rotations import euler_zyx_to_wxyz, slerp
-from odoviz_server.textio import data_lines, line_of_row, read_bytes, require_increasing
-from odoviz_server.trajectory import Trajectory, TrajectoryMeta
+from odoviz_server.io.confined import UNCONFINED, ConfinedFiles
+from odoviz_server.io.textio import data_lines, line_of_row, require_increasing
+from odoviz_server.model.geo import lla_to_enu
+from odoviz_server.model.interpolate import Bracket, bracket, heading_at, lerp
+from odoviz_server.model.parser_base import Offsets, Parser, Progress, SamplingDefaults
+from odoviz_server.model.rotations import euler_zyx_to_wxyz, slerp
+from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 
 DATASET = "Oxford RobotCar"
 PATH_KEYWORDS = ("oxford_robotcar", "robotcar")
@@ -39,10 +40,10 @@ CAMERA_DIRS: dict[str, str] = {
 }
 CAMERAS = tuple(CAMERA_DIRS)
 STEREO = ("stereo_centre", "stereo_left", "stereo_right")
-#: The original tool swapped Y/Z and inverted Y (METHODS.md §5) to bring the file's axes into
+#: The original tool swapped Y/Z and inverted Y (docs/methods.md §5) to bring the file's axes into
 #: Three.js's y-up world; these parsers already give ENU and the viewer is z-up: nothing to do.
 DEFAULT_OFFSETS = Offsets()
-#: METHODS.md §2: the original tool's RobotCar defaults.
+#: docs/methods.md §2: the original tool's RobotCar defaults.
 DEFAULT_SAMPLING = SamplingDefaults(every_m=12.0, every_deg=15.0)
 POSES_AT = ("auto", "images", "records")
 #: Conf of the parsers whose poses are INS/GPS records or interpolated at a camera's images.
@@ -79,7 +80,7 @@ def check_header(path: Path, data: bytes, header: Sequence[str]) -> None:
 
 
 def read_table(path: Path, header: Sequence[str], int_cols: Sequence[int], float_cols: Sequence[int],
-               delimiter: str | None = ",", names: Sequence[str] = ()) -> Table:
+               delimiter: str | None = ",", names: Sequence[str] = (), files: ConfinedFiles = UNCONFINED) -> Table:
     """Read a RobotCar table whose first line is ``header`` (pass ``()`` for a headerless file).
 
     Fast path: numpy's C tokenizer with a structured dtype, which parses the integer columns as exact
@@ -87,13 +88,14 @@ def read_table(path: Path, header: Sequence[str], int_cols: Sequence[int], float
     Unused columns are therefore not checked as numbers. On any failure the text is walked in Python
     to name the first bad line, field and reason.
 
-    ``names`` names the columns in errors when there is no header.
+    ``names`` names the columns in errors when there is no header; the file is read through ``files``.
 
     Raises:
+        PathError: from ``files`` (the file leads outside the data root).
         ParseError: empty or binary file, wrong header, wrong field count, a non-integer timestamp,
             a non-numeric, NaN or infinite value, or timestamps that do not increase.
     """
-    data = read_bytes(path)
+    data = files.read_text_bytes(path)
     skip = 1 if header else 0
     names = tuple(header) or tuple(names)
     if header:
@@ -177,26 +179,31 @@ def timestamps_file(run: Path, camera: str) -> Path:
     return run / ("stereo.timestamps" if camera in STEREO else f"{camera}.timestamps")
 
 
-def read_timestamps_file(path: Path) -> np.ndarray:
+def read_timestamps_file(path: Path, files: ConfinedFiles = UNCONFINED) -> np.ndarray:
     """(M,) int64 µs timestamps of a ``<µs> <chunk>`` file, checked to increase."""
     return read_table(path, (), int_cols=(0, 1), float_cols=(), delimiter=None,
-                      names=("timestamp", "chunk")).columns[0]
+                      names=("timestamp", "chunk"), files=files).columns[0]
 
 
-def list_image_folder(folder: Path) -> np.ndarray:
-    """(M,) int64 sorted timestamps of the ``<µs>.png`` / ``<µs>.jpg`` files in ``folder``."""
-    stems = {p.stem for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg") and _DIGITS.match(p.stem)}
+def list_image_folder(folder: Path, files: ConfinedFiles = UNCONFINED) -> np.ndarray:
+    """(M,) int64 sorted timestamps of the ``<µs>.png`` / ``<µs>.jpg`` files in ``folder`` (only the
+    names are read: a folder that leads outside the data root is refused by ``files``)."""
+    stems = {p.stem for p in files.iterdir(folder) if p.suffix.lower() in (".png", ".jpg") and _DIGITS.match(p.stem)}
     return np.array(sorted(int(s) for s in stems), dtype=np.int64)
 
 
-def find_image_times(run: Path, camera: str) -> ImageTimes | None:
-    """Image timestamps of ``camera``: from its timestamps file, else from its image folder, else None."""
+def find_image_times(run: Path, camera: str, files: ConfinedFiles = UNCONFINED) -> ImageTimes | None:
+    """Image timestamps of ``camera``: from its timestamps file, else from its image folder, else None.
+
+    Raises:
+        PathError: the timestamps file or the image folder leads outside what ``files`` allows.
+    """
     ts_file = timestamps_file(run, camera)
-    if ts_file.is_file():
-        return ImageTimes(read_timestamps_file(ts_file), ts_file.name)
+    if files.is_file(ts_file):
+        return ImageTimes(read_timestamps_file(ts_file, files), ts_file.name)
     folder = run / CAMERA_DIRS[camera]
-    if folder.is_dir():
-        times = list_image_folder(folder)
+    if files.is_dir(folder):
+        times = list_image_folder(folder, files)
         if len(times):
             return ImageTimes(times, f"{CAMERA_DIRS[camera]}/ (file names)")
     return None
@@ -269,7 +276,7 @@ def poses_at_records(rec: Records) -> Poses:
 
 
 def poses_at_times(rec: Records, times_us: np.ndarray) -> Poses:
-    """Records interpolated at ``times_us`` (M,) (METHODS.md §1): linear in position, slerp in
+    """Records interpolated at ``times_us`` (M,) (docs/methods.md §1): linear in position, slerp in
     orientation, wrap-safe in heading. Times outside the records' span take the nearest record and
     are flagged ``valid = False`` (never extrapolated)."""
     b = bracket(rec.timestamps_us, times_us)
@@ -296,7 +303,7 @@ def resolve_origin(conf_origin: Sequence[float] | None, rec: Records) -> tuple[f
 
 
 def select_poses(path: Path, rec: Records, conf: Mapping[str, Any], kind: str,
-                 progress: Progress) -> tuple[Poses, str, list[str]]:
+                 progress: Progress, files: ConfinedFiles = UNCONFINED) -> tuple[Poses, str, list[str]]:
     """Poses at the images of ``conf["camera"]`` or at the records, as ``conf["poses_at"]`` says.
 
     Returns:
@@ -306,7 +313,7 @@ def select_poses(path: Path, rec: Records, conf: Mapping[str, Any], kind: str,
     """
     camera, mode = conf["camera"], conf["poses_at"]
     run = run_dir(path, "gps")
-    found = None if mode == "records" else find_image_times(run, camera)
+    found = None if mode == "records" else find_image_times(run, camera, files)
     if found is None:
         if mode == "images":
             raise NotFoundError(f"{path}: no image timestamps for {camera}: neither "
@@ -324,7 +331,7 @@ def build_trajectory(parser: Parser, path: Path, conf: Mapping[str, Any], rec: R
                      frame_extra: str, progress: Progress, notes: Sequence[str] = ()) -> Trajectory:
     """The :class:`Trajectory` of an INS or GPS file: poses chosen by :func:`select_poses`,
     positions in ENU metres about the origin, GPS kept, images named when poses are at images."""
-    poses, source, more = select_poses(path, rec, conf, kind, progress)
+    poses, source, more = select_poses(path, rec, conf, kind, progress, parser.files)
     origin = resolve_origin(conf["origin_lla"], rec)
     images = image_names(poses.timestamps_us, conf["camera"]) if source == "image timestamps" else {}
     meta = TrajectoryMeta(
@@ -380,7 +387,7 @@ class RobotCarParser(Parser):
     cameras: ClassVar[tuple[str, ...]] = CAMERAS
     default_offsets = DEFAULT_OFFSETS
     default_sampling = DEFAULT_SAMPLING
-    #: Bayer mosaic of each camera's raw PNGs (SDK: stereo GBRG, mono RGGB), read by ``odoviz_server.images``.
+    #: Bayer mosaic of each camera's raw PNGs (SDK: stereo GBRG, mono RGGB), read by ``odoviz_server.model.pose_images``.
     bayer_patterns: ClassVar[dict[str, str]] = {cam: "GBRG" if cam in STEREO else "RGGB" for cam in CAMERAS}
     #: The exact first line of the file.
     header: ClassVar[tuple[str, ...]] = ()
@@ -408,6 +415,24 @@ class RobotCarParser(Parser):
         run = run_dir(path, path.parent.name)
         return (timestamps_file(run, conf["camera"]), run / CAMERA_DIRS[conf["camera"]])
 
+    @classmethod
+    def companion_folder(cls, path: Path) -> Path:
+        """The run folder (``gps/``, ``vo/``, the timestamps files and image folders are in it)."""
+        return path.parent.parent if path.parent.name in ("gps", "vo") else path.parent
+
+    @classmethod
+    def raw_image_bayer(cls, parts: Sequence[str]) -> str | None:
+        """A ``.png`` under a camera folder (``stereo/centre``, ``mono_left``, ...: ``CAMERA_DIRS``) is
+        a raw mosaic with that camera's pattern (stereo GBRG, mono RGGB); a ``.jpg`` is read as it is."""
+        if not parts or not parts[-1].lower().endswith(".png"):
+            return None
+        folders = tuple(parts[:-1])
+        for camera, folder in CAMERA_DIRS.items():
+            sub = tuple(folder.split("/"))
+            if any(folders[i:i + len(sub)] == sub for i in range(len(folders) - len(sub) + 1)):
+                return cls.bayer_patterns[camera]
+        return None
+
     def image_root(self, trajectory: Trajectory, camera: str) -> Path | None:
         """The run folder (image names are relative to it), from the first source file."""
         if not trajectory.meta.source_files:
@@ -418,8 +443,8 @@ class RobotCarParser(Parser):
     def image_path(self, trajectory: Trajectory, index: int, camera: str) -> Path | None:
         """``<run>/<camera dir>/<µs>.png``, or the ``.jpg`` of the same name if only that exists."""
         path = super().image_path(trajectory, index, camera)
-        if path is not None and not path.exists():
+        if path is not None and not self.files.exists(path):
             jpg = path.with_suffix(".jpg")
-            if jpg.exists():
+            if self.files.exists(jpg):
                 return jpg
         return path

@@ -20,11 +20,10 @@ from typing import Any
 import numpy as np
 
 from odoviz_server.errors import ConfError, ParseError
-from odoviz_server.geo import lla_to_enu
-from odoviz_server.parser import Parser, Progress, SamplingDefaults, no_progress
+from odoviz_server.model.geo import lla_to_enu
+from odoviz_server.model.parser_base import Parser, Progress, SamplingDefaults, no_progress
+from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 from odoviz_server.registry import Registry
-from odoviz_server.textio import read_text
-from odoviz_server.trajectory import Trajectory, TrajectoryMeta
 
 REQUIRED = ("timestamp", "latitude", "longitude")
 OPTIONAL = ("course", "speed", "accuracy")
@@ -63,7 +62,7 @@ class Bdd100kParser(Parser):
         fps = conf["fps"]
         if not fps > 0:
             raise ConfError(f"parser 'bdd100k': fps must be > 0, got {fps}")
-        text = read_text(path)
+        text = self.files.read_text(path)
         try:
             doc = json.loads(text)
         except json.JSONDecodeError as e:

@@ -18,11 +18,12 @@ from typing import Any
 import numpy as np
 
 from odoviz_server.errors import ConfError, ParseError
-from odoviz_server.parser import Offsets, Parser, Progress, SamplingDefaults, no_progress
+from odoviz_server.io.confined import UNCONFINED, ConfinedFiles
+from odoviz_server.io.textio import line_of_row, load_table, require_finite, require_increasing
+from odoviz_server.model.parser_base import Offsets, Parser, Progress, SamplingDefaults, no_progress
+from odoviz_server.model.rotations import matrix_to_wxyz
+from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 from odoviz_server.registry import Registry
-from odoviz_server.rotations import matrix_to_wxyz
-from odoviz_server.textio import line_of_row, load_table, read_bytes, require_finite, require_increasing
-from odoviz_server.trajectory import Trajectory, TrajectoryMeta
 
 COLUMNS = ("r11", "r12", "r13", "tx", "r21", "r22", "r23", "ty", "r31", "r32", "r33", "tz")
 CAMERAS = ("cam_0", "cam_1", "cam_2", "cam_3")
@@ -43,7 +44,7 @@ class KittiParser(Parser):
     cameras = CAMERAS
     #: frame_period_s: time between poses used only when no times file is found (KITTI records at 10 Hz).
     default_conf = {"frame_period_s": 0.1}
-    # The original tool rotated −180° about Y (METHODS.md §5) for Three.js's y-up world; in the
+    # The original tool rotated −180° about Y (docs/methods.md §5) for Three.js's y-up world; in the
     # z-up viewer, −90° about x takes the camera frame (y down, z forward) to ground x–y, up = −y.
     default_offsets = Offsets(rotation_deg=(-90.0, 0.0, 0.0))
     default_sampling = SamplingDefaults(every_m=10.0)
@@ -63,7 +64,7 @@ class KittiParser(Parser):
         period = self.resolve_conf(conf)["frame_period_s"]
         if not period > 0:
             raise ConfError(f"parser 'kitti': frame_period_s must be > 0, got {period}")
-        data = read_bytes(path)
+        data = self.files.read_text_bytes(path)
         table = load_table(path, data, 12, range(12), names=COLUMNS)
         require_finite(path, data, table, "pose")
         matrices = table.reshape(-1, 3, 4)
@@ -88,10 +89,10 @@ class KittiParser(Parser):
 
     def _timestamps(self, path: Path, n: int, period: float) -> tuple[np.ndarray, Path | None, list[str]]:
         """(n,) seconds from the times file beside ``path``, or ``index × period`` with a note."""
-        times_file = find_times_file(path)
+        times_file = find_times_file(path, self.files)
         if times_file is None:
             return np.arange(n) * period, None, [f"no times file found: timestamps are index x {period} s"]
-        data = read_bytes(times_file)
+        data = self.files.read_text_bytes(times_file)
         times = load_table(times_file, data, 1, [0], names=("time_s",))[:, 0]
         require_finite(times_file, data, times, "time_s")
         if len(times) != n:
@@ -104,6 +105,11 @@ class KittiParser(Parser):
     def companions(cls, path: Path, conf: Mapping[str, Any]) -> Sequence[Path]:
         """Every place a times file may be (the first existing one is used)."""
         return times_candidates(path)
+
+    @classmethod
+    def companion_folder(cls, path: Path) -> Path:
+        """The dataset folder (``poses/`` and ``sequences/`` are both in it)."""
+        return kitti_root(path)
 
     def image_root(self, trajectory: Trajectory, camera: str) -> Path | None:
         if camera not in CAMERAS or not trajectory.meta.source_files:
@@ -146,9 +152,13 @@ def times_candidates(poses: Path) -> list[Path]:
     return [c for c in candidates if c != poses]
 
 
-def find_times_file(poses: Path) -> Path | None:
-    """The first existing times file of ``poses`` among :func:`times_candidates`, or None."""
-    return next((c for c in times_candidates(poses) if c.is_file()), None)
+def find_times_file(poses: Path, files: ConfinedFiles = UNCONFINED) -> Path | None:
+    """The first existing times file of ``poses`` among :func:`times_candidates`, or None.
+
+    Raises:
+        PathError: a candidate is a symlink leading outside what ``files`` allows.
+    """
+    return next((c for c in times_candidates(poses) if files.is_file(c)), None)
 
 
 def _require_rotations(path: Path, data: bytes, rotations: np.ndarray) -> None:

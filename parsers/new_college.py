@@ -21,10 +21,10 @@ from typing import Any
 import numpy as np
 
 from odoviz_server.errors import ConfError, ParseError
-from odoviz_server.parser import Parser, Progress, SamplingDefaults, no_progress
+from odoviz_server.io.textio import data_lines, is_number, line_of_row, load_table
+from odoviz_server.model.parser_base import Parser, Progress, SamplingDefaults, no_progress
+from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 from odoviz_server.registry import Registry
-from odoviz_server.textio import data_lines, is_number, line_of_row, load_table, read_bytes
-from odoviz_server.trajectory import Trajectory, TrajectoryMeta
 
 COLUMNS = ("image", "x", "y")
 CAMERAS = ("pan_tilt", "left", "right")
@@ -60,7 +60,7 @@ class NewCollegeParser(Parser):
         first = self.resolve_conf(conf)["first_camera"]
         if first not in ("left", "right"):
             raise ConfError(f"parser 'new_college': first_camera must be 'left' or 'right', got {first!r}")
-        data = read_bytes(path)
+        data = self.files.read_text_bytes(path)
         xy = load_table(path, data, 3, [1, 2], names=COLUMNS)
         names = np.array([line.split()[0] for _, line in data_lines(data)])
         no_fix = _no_fix_rows(path, data, xy)

@@ -32,10 +32,11 @@ from typing import Any
 import numpy as np
 
 from odoviz_server.errors import ConfError, ParseError
-from odoviz_server.parser import Offsets, Parser, Progress, SamplingDefaults, no_progress
+from odoviz_server.io.confined import UNCONFINED, ConfinedFiles
+from odoviz_server.io.textio import data_lines, is_number
+from odoviz_server.model.parser_base import Offsets, Parser, Progress, SamplingDefaults, no_progress
+from odoviz_server.model.trajectory import PointCloud, Trajectory, TrajectoryMeta
 from odoviz_server.registry import Registry
-from odoviz_server.textio import data_lines, is_number, read_text
-from odoviz_server.trajectory import PointCloud, Trajectory, TrajectoryMeta
 
 HEADER = "NVM_V3"
 CAMERA_FIELDS = 11
@@ -65,7 +66,7 @@ class NvmParser(Parser):
     cameras = ("image",)
     #: model: which model to load (0-based), -1 for all; load_points: read the 3D points too.
     default_conf = {"model": 0, "load_points": True}
-    # The original tool's CMU view (METHODS.md §5: swap and invert axes) targeted Three.js's y-up
+    # The original tool's CMU view (docs/methods.md §5: swap and invert axes) targeted Three.js's y-up
     # world. NVM frames are arbitrary; with no real CMU Seasons file here the model frame is taken
     # as z-up (ground x–y) and shown as it is; the offsets panel turns other frames upright.
     default_offsets = Offsets()
@@ -83,7 +84,7 @@ class NvmParser(Parser):
         which, load_points = conf["model"], conf["load_points"]
         if which < -1:
             raise ConfError(f"parser 'nvm': model must be a model index >= 0, or -1 for all; got {which}")
-        models = read_models(path, which, load_points)
+        models = read_models(path, which, load_points, self.files)
         if which >= len(models):
             raise ConfError(f"parser 'nvm': model {which} asked for, but {path.name} has {len(models)} model(s)")
         chosen = models if which == -1 else [models[which]]
@@ -125,19 +126,22 @@ class NvmParser(Parser):
         nvm = Path(trajectory.meta.source_files[0])
         for folder in [nvm.parent, *nvm.parent.parents][:4]:
             for candidate in (folder / "images" / nvm.stem, folder / "images"):
-                if candidate.is_dir():
+                # Folders above the data root do not exist for self.files; a planted link is refused.
+                if self.files.is_dir(candidate):
                     return candidate
         return nvm.parent
 
 
-def read_models(path: Path, which: int = -1, load_points: bool = True) -> list[NvmModel]:
-    """Every model of the NVM file ``path``; cameras and points are filled in only for model
-    ``which`` (-1 = all); the other models' camera lines are checked, their points only counted.
+def read_models(path: Path, which: int = -1, load_points: bool = True,
+                files: ConfinedFiles = UNCONFINED) -> list[NvmModel]:
+    """Every model of the NVM file ``path`` (read through ``files``); cameras and points are filled in
+    only for model ``which`` (-1 = all); the other models' camera lines are checked, their points only
+    counted.
 
     Raises:
         ParseError naming the line of a wrong header, count, camera or point line.
     """
-    lines = _Lines(path, read_text(path))
+    lines = _Lines(path, files.read_text(path))
     number, fields = lines.next("the NVM_V3 header")
     if fields[0] != HEADER:
         hint = " (NVM_V3_R9T rotation matrices are not supported)" if fields[0].startswith(HEADER) else ""

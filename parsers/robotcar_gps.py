@@ -9,11 +9,16 @@ from typing import Any
 
 import numpy as np
 
-from odoviz_server.parser import Progress, no_progress
+from odoviz_server.model.parser_base import Progress, no_progress
+from odoviz_server.model.trajectory import Trajectory
+from odoviz_server.parsers._robotcar import (
+    RECORDS_CONF,
+    Records,
+    RobotCarParser,
+    build_trajectory,
+    read_table,
+)
 from odoviz_server.registry import Registry
-from odoviz_server.trajectory import Trajectory
-
-from ._robotcar import RECORDS_CONF, Records, RobotCarParser, build_trajectory, read_table
 
 COLUMNS = ("timestamp", "num_satellites", "latitude", "longitude", "altitude", "latitude_sigma",
            "longitude_sigma", "altitude_sigma", "northing", "easting", "down", "utm_zone")
@@ -57,7 +62,7 @@ class RobotCarGpsParser(RobotCarParser):
     def load(self, path: Path, conf: Mapping[str, Any], progress: Progress = no_progress) -> Trajectory:
         conf = self.resolve_conf(conf)
         progress(0.0, f"reading {path.name}")
-        table = read_table(path, COLUMNS, int_cols=(0,), float_cols=USED)
+        table = read_table(path, COLUMNS, int_cols=(0,), float_cols=USED, files=self.files)
         c = table.columns
         rec = Records(timestamps_us=c[0], lla=(c[2], c[3], c[4]), headings_deg=course_over_ground_deg(table.stack(USED)))
         note = f"headings: course over ground between fixes (held while a step is under {MIN_COURSE_STEP_M} m)"

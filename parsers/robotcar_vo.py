@@ -16,13 +16,12 @@ from typing import Any
 import numpy as np
 
 from odoviz_server.errors import ParseError
-from odoviz_server.parser import Offsets, Progress, no_progress
+from odoviz_server.io.textio import line_of_row
+from odoviz_server.model.parser_base import Offsets, Progress, no_progress
+from odoviz_server.model.rotations import euler_zyx_to_matrix, matrix_to_wxyz, yaw_deg_from_wxyz
+from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
+from odoviz_server.parsers._robotcar import STEREO, RobotCarParser, image_names, read_table
 from odoviz_server.registry import Registry
-from odoviz_server.rotations import euler_zyx_to_matrix, matrix_to_wxyz, yaw_deg_from_wxyz
-from odoviz_server.textio import line_of_row
-from odoviz_server.trajectory import Trajectory, TrajectoryMeta
-
-from ._robotcar import STEREO, RobotCarParser, image_names, read_table
 
 COLUMNS = ("source_timestamp", "destination_timestamp", "x", "y", "z", "roll", "pitch", "yaw")
 
@@ -64,7 +63,7 @@ class RobotCarVoParser(RobotCarParser):
     def load(self, path: Path, conf: Mapping[str, Any], progress: Progress = no_progress) -> Trajectory:
         self.resolve_conf(conf)
         progress(0.0, f"reading {path.name}")
-        table = read_table(path, COLUMNS, int_cols=(0, 1), float_cols=range(2, 8))
+        table = read_table(path, COLUMNS, int_cols=(0, 1), float_cols=range(2, 8), files=self.files)
         times = np.concatenate([table.columns[1][:1], table.columns[0]])
         if times[1] <= times[0]:
             # The chain starts at row 0's destination frame, which must come before its source frame.

@@ -1,7 +1,7 @@
 """UQ St Lucia runs (``st_lucia/<run>/``): a GPS/INS ``*.log`` plus the ``*_MultiCamera0.log`` camera log.
 
 No real sample of these files could be found; the layout below is the one the original OdoViz
-reader used (DATASETS.md):
+reader used (docs/datasets.md):
 
 * GPS/INS log, whitespace separated, one record per line (an optional header line is skipped):
   fields 0/1 seconds and microseconds, 2–4 latitude, longitude (degrees), altitude (metres),
@@ -11,7 +11,7 @@ reader used (DATASETS.md):
 
 When a camera log sits beside the loaded GPS/INS log (conf ``camera_log``: ``"auto"`` finds
 ``*MultiCamera0.log``; a file name picks one; ``"none"`` ignores it), each camera-0 image gets a
-pose interpolated from the two neighbouring records (METHODS.md §1; linear position, slerp
+pose interpolated from the two neighbouring records (docs/methods.md §1; linear position, slerp
 orientation, wrap-safe heading); images outside the log's time span take the nearest record and are
 flagged ``valid = False``. Both cameras' image names go on that pose (``cam_0``, ``cam_1``: one line
 of the log is one capture). Without a camera log the poses are the records themselves.
@@ -28,21 +28,21 @@ from typing import Any
 import numpy as np
 
 from odoviz_server.errors import ConfError, ParseError
-from odoviz_server.geo import lla_to_enu
-from odoviz_server.interpolate import bracket, heading_at, lerp, slerp_at
-from odoviz_server.parser import Parser, Progress, SamplingDefaults, no_progress
-from odoviz_server.registry import Registry
-from odoviz_server.rotations import euler_zyx_to_wxyz
-from odoviz_server.textio import (
+from odoviz_server.io.confined import UNCONFINED, ConfinedFiles
+from odoviz_server.io.textio import (
     data_lines,
     is_number,
     line_of_row,
     load_table,
-    read_bytes,
     require_finite,
     require_increasing,
 )
-from odoviz_server.trajectory import Trajectory, TrajectoryMeta
+from odoviz_server.model.geo import lla_to_enu
+from odoviz_server.model.interpolate import bracket, heading_at, lerp, slerp_at
+from odoviz_server.model.parser_base import Parser, Progress, SamplingDefaults, no_progress
+from odoviz_server.model.rotations import euler_zyx_to_wxyz
+from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
+from odoviz_server.registry import Registry
 
 #: GPS/INS log columns read: seconds, microseconds, lat, lon, alt, roll, pitch, yaw.
 INS_COLUMNS = (0, 1, 2, 3, 4, 9, 10, 11)
@@ -84,9 +84,9 @@ class StLuciaParser(Parser):
         conf = self.resolve_conf(conf)
         if "multicamera" in path.name.lower():
             raise ParseError(path, "this is the camera log: load the GPS/INS log beside it instead")
-        times_us, lla, rpy = read_ins_log(path)
+        times_us, lla, rpy = read_ins_log(path, self.files)
         origin = _origin(conf["origin_lla"], lla)
-        camera_log = find_camera_log(path, conf["camera_log"])
+        camera_log = find_camera_log(path, conf["camera_log"], self.files)
         progress(0.5, "GPS/INS log read")
         positions = lla_to_enu(lla, origin)
         quats = euler_zyx_to_wxyz(rpy[:, 0], rpy[:, 1], rpy[:, 2])
@@ -96,7 +96,7 @@ class StLuciaParser(Parser):
                               orientations_wxyz=quats, headings_deg=headings, gps_lla=lla,
                               meta=self._meta(origin, (path,), "GPS/INS records",
                                               ["no camera log beside the file: poses are the records"]))
-        cam_us, names = read_camera_log(camera_log)
+        cam_us, names = read_camera_log(camera_log, self.files)
         b = bracket(times_us, cam_us)
         outside = int((~b.in_span).sum())
         notes = [f"{outside} of {len(cam_us)} image timestamps fall outside the GPS/INS span: nearest record, "
@@ -128,9 +128,9 @@ class StLuciaParser(Parser):
         return Path(trajectory.meta.source_files[0]).parent / "images"
 
 
-def read_ins_log(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def read_ins_log(path: Path, files: ConfinedFiles = UNCONFINED) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(N,) int64 µs timestamps, (N, 3) lat/lon/alt and (N, 3) roll/pitch/yaw (radians) of a GPS/INS log."""
-    data = read_bytes(path)
+    data = files.read_text_bytes(path)
     skip, ncols = _layout(path, data, 12, header=None)
     table = load_table(path, data, ncols, INS_COLUMNS, skip_lines=skip, names=INS_NAMES)
     require_finite(path, data, table, "record", skip_lines=skip)
@@ -143,9 +143,9 @@ def read_ins_log(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return times, table[:, 2:5], table[:, 5:8]
 
 
-def read_camera_log(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def read_camera_log(path: Path, files: ConfinedFiles = UNCONFINED) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """(M,) int64 camera-0 µs timestamps and the image names {cam_0, cam_1: (M,) str} of a camera log."""
-    data = read_bytes(path)
+    data = files.read_text_bytes(path)
     skip, ncols = _layout(path, data, 12, header=True)
     table = load_table(path, data, ncols, CAM_COLUMNS, skip_lines=skip, names=CAM_NAMES)
     require_finite(path, data, table, "timestamp", skip_lines=skip)
@@ -157,18 +157,22 @@ def read_camera_log(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     return times, names
 
 
-def find_camera_log(ins_log: Path, choice: str) -> Path | None:
-    """The camera log to pair with ``ins_log`` per conf ``camera_log`` ("auto", "none" or a file name)."""
+def find_camera_log(ins_log: Path, choice: str, files: ConfinedFiles = UNCONFINED) -> Path | None:
+    """The camera log to pair with ``ins_log`` per conf ``camera_log`` ("auto", "none" or a file name).
+
+    Raises:
+        ConfError: a bad ``choice``. PathError: the log found is a symlink leading outside ``files``.
+    """
     if choice == "none":
         return None
     if choice != "auto":
         if not choice or Path(choice).name != choice or choice in (".", ".."):
             raise ConfError(f"parser 'st_lucia': camera_log must be 'auto', 'none' or a file name, got {choice!r}")
         chosen = ins_log.parent / choice
-        if not chosen.is_file():
+        if not files.is_file(chosen):
             raise ConfError(f"parser 'st_lucia': camera_log {choice!r} is not a file beside {ins_log.name}")
         return chosen
-    found = sorted(p for p in ins_log.parent.glob(CAMERA_LOG_GLOB) if p.is_file() and p != ins_log)
+    found = [p for p in files.glob(ins_log.parent, CAMERA_LOG_GLOB) if p != ins_log and files.is_file(p)]
     return found[0] if found else None
 
 

@@ -14,11 +14,11 @@ from typing import Any
 import numpy as np
 
 from odoviz_server.errors import ParseError
-from odoviz_server.parser import Parser, Progress, SamplingDefaults, no_progress
+from odoviz_server.io.textio import line_of_row, load_table, require_finite, require_increasing
+from odoviz_server.model.parser_base import Parser, Progress, SamplingDefaults, no_progress
+from odoviz_server.model.rotations import yaw_deg_from_wxyz
+from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 from odoviz_server.registry import Registry
-from odoviz_server.rotations import yaw_deg_from_wxyz
-from odoviz_server.textio import line_of_row, load_table, read_bytes, require_finite, require_increasing
-from odoviz_server.trajectory import Trajectory, TrajectoryMeta
 
 COLUMNS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
 
@@ -45,7 +45,7 @@ class TumParser(Parser):
         return 0.6 if ok else 0.0
 
     def load(self, path: Path, conf: Mapping[str, Any], progress: Progress = no_progress) -> Trajectory:
-        data = read_bytes(path)
+        data = self.files.read_text_bytes(path)
         table = load_table(path, data, 8, range(8), comments="#", names=COLUMNS)
         require_finite(path, data, table, "pose", comments="#")
         require_increasing(path, data, table[:, 0], comments="#")

@@ -10,8 +10,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from odoviz_server.app import create_app
-from odoviz_server.matching import MatchParams, match_poses
-from odoviz_server.sampling import adaptive_sample
+from odoviz_server.curation.matching import MatchParams, match_poses
+from odoviz_server.curation.sampling import adaptive_sample
 from odoviz_server.settings import Settings
 
 KITTI = "kitti_odometry/KITTI_00_gt.txt"
@@ -116,7 +116,7 @@ def test_sampling_steps_are_memoised(client: TestClient) -> None:
 
 
 def test_location_classes_of_two_real_runs(client: TestClient) -> None:
-    from odoviz_server.locations import discretise
+    from odoviz_server.curation.locations import discretise
 
     day, night = load(client, DAY), load(client, NIGHT)
     answer = client.post("/api/curation/locations", json={"reference": day["id"], "targets": [night["id"]]})
@@ -132,7 +132,7 @@ def test_location_classes_of_two_real_runs(client: TestClient) -> None:
 @pytest.mark.parametrize("kind", ["sampled_poses", "correspondences", "location_classes"])
 def test_exports_download_with_provenance_and_load_back(client: TestClient, kind: str, tmp_path: Path,
                                                         shared_data: Path) -> None:
-    from odoviz_server.exports import read_export
+    from odoviz_server.curation.exports import read_export
 
     day, night = load(client, DAY), load(client, NIGHT)
     answer = client.post("/api/curation/export", json={"kind": kind, "reference": day["id"], "targets": [night["id"]]})

@@ -1,17 +1,20 @@
-"""GET /api/trajectories/{id}/image/{index}: JPEG, sizes, placeholders, errors, ETag."""
+"""GET /api/trajectories/{id}/image/{index} and /api/images/<data-root path>: JPEG, sizes, placeholders,
+errors, ETag, raw mosaics demosaiced through the parsers."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from test_images import BLOCKS, block_centres, write_robotcar_run
+from test_images import BLOCKS, block_centres, blocks_rgb, mosaic, write_robotcar_run
 
+from odoviz_server.api.image_routes import raw_bayer_pattern
 from odoviz_server.app import create_app
-from odoviz_server.registry import build_registry
+from odoviz_server.registry import Registry, build_registry
 from odoviz_server.settings import Settings
 
 
@@ -101,3 +104,93 @@ def test_etag_revalidation(client: TestClient) -> None:
     assert again.status_code == 304 and again.content == b""
     other_size = client.get(f"/api/trajectories/{traj}/image/0", params={"max_size": 32})
     assert other_size.headers["etag"] != etag
+
+
+# -- GET /api/images/<data-root path> -------------------------------------------------------------
+LAB_RAW = '''
+from odoviz_server.model.parser_base import Parser
+
+class LabRaw(Parser):
+    name = "lab_raw"
+    description = "a lab camera that stores raw RGGB PNGs in lab_cam/"
+    dataset = "lab"
+
+    @classmethod
+    def sniff(cls, path, head):
+        return 0.0
+
+    def load(self, path, conf, progress=None):
+        raise NotImplementedError
+
+    @classmethod
+    def raw_image_bayer(cls, parts):
+        return "RGGB" if "lab_cam" in parts[:-1] and parts[-1].endswith(".png") else None
+
+def register(registry):
+    registry.add_parser(LabRaw)
+'''
+
+
+def data_client(root: Path, state: Path, registry: Registry | None = None) -> TestClient:
+    registry = build_registry(use_entry_points=False) if registry is None else registry
+    return TestClient(create_app(Settings(data_root=root, state_dir=state, tile_url=None), registry))
+
+
+@pytest.fixture()
+def root(tmp_path: Path) -> Path:
+    root = tmp_path / "data"
+    (root / "pics").mkdir(parents=True)
+    cv2.imwrite(str(root / "pics" / "blocks.jpg"), cv2.cvtColor(blocks_rgb(64, 64), cv2.COLOR_RGB2BGR))
+    raw = root / "oxford_robotcar" / "run" / "stereo" / "centre"
+    raw.mkdir(parents=True)
+    cv2.imwrite(str(raw / "1.png"), mosaic(blocks_rgb(64, 64), "GBRG"))
+    return root
+
+
+def test_real_jpeg_thumbnail_cached_with_etag(root: Path, tmp_path: Path) -> None:
+    client = data_client(root, tmp_path / "state")
+    r = client.get("/api/images/pics/blocks.jpg", params={"max_size": 32})
+    assert r.status_code == 200 and "x-odoviz-placeholder" not in r.headers
+    image = decode(r.content)
+    assert image.shape == (32, 32, 3)
+    assert all(np.abs(np.subtract(g, w)).max() <= 12 for g, w in zip(block_centres(image), BLOCKS, strict=True))
+    again = client.get("/api/images/pics/blocks.jpg", params={"max_size": 32},
+                       headers={"If-None-Match": r.headers["etag"]})
+    assert again.status_code == 304
+    assert len(client.app.state.image_cache) == 1  # type: ignore[attr-defined]
+
+
+def test_raw_robotcar_png_is_demosaiced(root: Path, tmp_path: Path) -> None:
+    client = data_client(root, tmp_path / "state")
+    r = client.get("/api/images/oxford_robotcar/run/stereo/centre/1.png")
+    assert r.status_code == 200
+    assert all(np.abs(np.subtract(g, w)).max() <= 12
+               for g, w in zip(block_centres(decode(r.content)), BLOCKS, strict=True))
+    shutil.copy(root / "oxford_robotcar/run/stereo/centre/1.png", root / "pics" / "grey.png")
+    grey = decode(client.get("/api/images/pics/grey.png").content)  # not under a camera folder: grey
+    assert np.abs(grey[..., 0].astype(int) - grey[..., 2]).max() <= 3
+
+
+def test_bayer_is_recognised_by_camera_folder(registry: Registry) -> None:
+    """The route asks the parsers (RobotCar's raw_image_bayer), never a parser module."""
+    assert raw_bayer_pattern(registry, "oxford_robotcar/r/stereo/centre/1.png") == "GBRG"
+    assert raw_bayer_pattern(registry, "r/mono_rear/1.png") == "RGGB"
+    assert raw_bayer_pattern(registry, "oxford_robotcar/r/stereo/centre/1.jpg") is None
+    assert raw_bayer_pattern(registry, "r/stereo/1.png") is None
+    assert raw_bayer_pattern(registry, "stereo/centre") is None
+    without_robotcar = Registry()
+    without_robotcar.parsers = {n: c for n, c in registry.parsers.items() if not n.startswith("robotcar")}
+    assert raw_bayer_pattern(without_robotcar, "oxford_robotcar/r/stereo/centre/1.png") is None
+
+
+def test_a_lab_parser_can_claim_its_raw_images(tmp_path: Path) -> None:
+    """Any plugin's parser, not only a built-in one, makes the data-root image route demosaic."""
+    plugins = tmp_path / "plugins"
+    plugins.mkdir()
+    (plugins / "lab_raw.py").write_text(LAB_RAW)
+    root = tmp_path / "data"
+    (root / "lab_cam").mkdir(parents=True)
+    cv2.imwrite(str(root / "lab_cam" / "1.png"), mosaic(blocks_rgb(64, 64), "RGGB"))
+    client = data_client(root, tmp_path / "state", build_registry([plugins], use_entry_points=False))
+    image = decode(client.get("/api/images/lab_cam/1.png").content)
+    assert all(np.abs(np.subtract(g, w)).max() <= 12 for g, w in zip(block_centres(image), BLOCKS, strict=True))

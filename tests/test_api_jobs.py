@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 from test_jobs_runner import StepsKind
 
 from odoviz_server.app import create_app
-from odoviz_server.exports import read_export
+from odoviz_server.curation.exports import read_export
 from odoviz_server.registry import build_registry
 from odoviz_server.settings import Settings
 

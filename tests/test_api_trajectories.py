@@ -12,13 +12,13 @@ from typing import Any
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from odoviz_server.parsers.tum import TumParser
 
 from odoviz_server.app import create_app
-from odoviz_server.parser import Progress, no_progress
+from odoviz_server.model.parser_base import Progress, no_progress
+from odoviz_server.model.trajectory import Trajectory
+from odoviz_server.parsers.tum import TumParser
 from odoviz_server.registry import Registry, build_registry
 from odoviz_server.settings import Settings
-from odoviz_server.trajectory import Trajectory
 
 
 class CountingTum(TumParser):

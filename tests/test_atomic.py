@@ -6,7 +6,7 @@ import stat
 
 import pytest
 
-from odoviz_server.atomic import atomic_file, write_atomic
+from odoviz_server.io.atomic import atomic_file, write_atomic
 
 
 def test_writes_whole_files_with_normal_permissions(tmp_path):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import orjson
 import pytest
 
-from odoviz_server.cli import main
+from odoviz_server.cli.main import main
 
 TUM = "# t x y z qx qy qz qw\n0.0 0 0 0 0 0 0 1\n1.0 3 4 0 0 0 0 1\n2.0 6 8 0 0 0 0 1\n"
 

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from odoviz_server.cli import main
-from odoviz_server.exports import classes_from_record, read_export
-from odoviz_server.locations import BatchSampler
-from odoviz_server.matching import MatchParams
+from odoviz_server.cli.main import main
+from odoviz_server.curation.exports import classes_from_record, read_export
+from odoviz_server.curation.locations import BatchSampler
+from odoviz_server.curation.matching import MatchParams
 
 RUN_1210 = "oxford_robotcar/2014-12-10-18-10-50"
 RUN_1202 = "oxford_robotcar/2014-12-02-15-30-08"

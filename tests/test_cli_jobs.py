@@ -11,8 +11,8 @@ from typing import Any
 import orjson
 import pytest
 
-from odoviz_server.cli import main
-from odoviz_server.cli_jobs import follow, parse_inputs, parse_params
+from odoviz_server.cli.job_commands import follow, parse_inputs, parse_params
+from odoviz_server.cli.main import main
 from odoviz_server.errors import ConfError
 
 TRAJECTORY = "kitti/poses/00.txt"

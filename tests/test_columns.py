@@ -6,9 +6,9 @@ import numpy as np
 import orjson
 import pytest
 
-from odoviz_server.columns import field_names, pose_columns, to_json
 from odoviz_server.errors import ConfError
-from odoviz_server.trajectory import Trajectory, TrajectoryMeta
+from odoviz_server.model.columns import field_names, pose_columns, to_json
+from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 
 META = TrajectoryMeta(dataset="T", parser="t", parser_version="1")
 

@@ -15,9 +15,10 @@ import pytest
 from odoviz_server import demo
 from odoviz_server.demo import build, pool, render, robotcar, scenes
 from odoviz_server.errors import PathError
-from odoviz_server.geo import lla_to_enu, lla_to_utm
+from odoviz_server.model.geo import lla_to_enu, lla_to_utm
+from odoviz_server.model.rotations import euler_zyx_to_matrix
 from odoviz_server.registry import build_registry
-from odoviz_server.rotations import euler_zyx_to_matrix
+from odoviz_server.settings import Settings, settings_from_env
 
 INS_HEADER = ("timestamp,ins_status,latitude,longitude,altitude,northing,easting,down,utm_zone,"
               "velocity_north,velocity_east,velocity_down,roll,pitch,yaw")
@@ -193,13 +194,17 @@ def test_refuses_to_replace_a_folder_that_is_not_a_demo(tmp_path: Path) -> None:
     assert (tmp_path / "mine.txt").read_text() == "user data"
 
 
-def test_default_demo_dir(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    monkeypatch.setenv("ODOVIZ_STATE_DIR", str(tmp_path / "state"))
-    assert demo.default_demo_dir() == tmp_path / "state" / f"demo-{scenes.DEMO_VERSION}"
-    assert demo.default_demo_dir(tmp_path / "given") == tmp_path / "given" / f"demo-{scenes.DEMO_VERSION}"
+def test_default_demo_dir_is_in_the_settings_state_dir(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    given = Settings(data_root=tmp_path, state_dir=tmp_path / "given")
+    assert demo.default_demo_dir(given) == tmp_path / "given" / f"demo-{scenes.DEMO_VERSION}"
+    # The environment reaches the demo only through settings_from_env (the CLI's settings).
+    monkeypatch.setenv("ODOVIZ_STATE_DIR", str(tmp_path / "env-state"))
+    assert demo.default_demo_dir(given) == tmp_path / "given" / f"demo-{scenes.DEMO_VERSION}"
+    assert demo.default_demo_dir(settings_from_env()) == tmp_path / "env-state" / f"demo-{scenes.DEMO_VERSION}"
     monkeypatch.delenv("ODOVIZ_STATE_DIR")
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    assert demo.default_demo_dir() == tmp_path / "home" / ".cache" / "odoviz-server" / f"demo-{scenes.DEMO_VERSION}"
+    home = tmp_path / "home" / ".cache" / "odoviz-server" / f"demo-{scenes.DEMO_VERSION}"
+    assert demo.default_demo_dir(settings_from_env()) == home
 
 
 # -- RobotCar formats -----------------------------------------------------------------------------
@@ -453,7 +458,7 @@ def test_nvm_structure_and_projections(root: Path) -> None:
     points = [ln.split() for ln in lines[5 + n_cams:5 + n_cams + n_points]]
     assert len(points) == n_points > 500
     assert lines[5 + n_cams + n_points:][2] == "0"  # the model count that ends the models
-    from odoviz_server.rotations import wxyz_to_matrix
+    from odoviz_server.model.rotations import wxyz_to_matrix
 
     rot = wxyz_to_matrix(q)
     errors = []
@@ -502,8 +507,8 @@ def test_registered_parsers_load_the_demo(parser: str, root: Path, runs: list[Pa
 def test_retrieval_example_reads_and_improves_with_the_epochs(demo_root: Path) -> None:
     """The review page's demo input: the readers accept it, its images are the demo's rendered
     stereo frames of all three traversals, and the later epochs retrieve better."""
-    from odoviz_server.metrics import epoch_metrics
-    from odoviz_server.retrieval import check_epoch_images, find_epochs, load_epoch, load_image_index
+    from odoviz_server.review.metrics import epoch_metrics
+    from odoviz_server.review.readers import check_epoch_images, find_epochs, load_epoch, load_image_index
 
     folder = demo_root / "retrieval"
     index = load_image_index(folder / "data.json")

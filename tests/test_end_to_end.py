@@ -19,6 +19,7 @@ import httpx
 import pytest
 
 from odoviz_server.demo import default_demo_dir, generate
+from odoviz_server.settings import settings_from_env
 
 #: A trajectory file of every kind the demo holds, found by file name.
 TRAJECTORY_NAMES = ("ins.csv", "gps.csv", "vo.csv", "00.txt", "ImageCollectionCoordinates.txt", "model.nvm")
@@ -33,7 +34,7 @@ def state_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def demo_root(state_dir: Path) -> Path:
     os.environ["ODOVIZ_STATE_DIR"] = str(state_dir)
     try:
-        return generate(default_demo_dir())
+        return generate(default_demo_dir(settings_from_env()))
     finally:
         del os.environ["ODOVIZ_STATE_DIR"]
 

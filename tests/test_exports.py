@@ -1,4 +1,4 @@
-"""Export records (odoviz_server/exports.py): provenance, image paths, write -> read round trips."""
+"""Export records (odoviz_server/curation/exports.py): provenance, image paths, write -> read round trips."""
 
 from __future__ import annotations
 
@@ -12,8 +12,7 @@ import orjson
 import pytest
 
 from odoviz_server import __version__
-from odoviz_server.errors import ConfError, NotFoundError, ParseError
-from odoviz_server.exports import (
+from odoviz_server.curation.exports import (
     FORMAT_VERSION,
     Traversal,
     classes_from_record,
@@ -25,9 +24,10 @@ from odoviz_server.exports import (
     sampled_poses_record,
     write_export,
 )
-from odoviz_server.locations import BatchSampler, build_location_classes, discretise
+from odoviz_server.curation.locations import BatchSampler, build_location_classes, discretise
+from odoviz_server.curation.sampling import adaptive_sample
+from odoviz_server.errors import ConfError, NotFoundError, ParseError
 from odoviz_server.registry import Registry
-from odoviz_server.sampling import adaptive_sample
 
 RUN_1210 = "oxford_robotcar/2014-12-10-18-10-50"
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from odoviz_server.folders import find_folders
+from odoviz_server.io.folders import find_folders
 
 
 def has_marker(entries: list[os.DirEntry[str]]) -> bool:

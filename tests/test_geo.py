@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from odoviz_server import geo
+from odoviz_server.model import geo
 
 
 def test_haversine_one_degree_of_equator_is_r_times_pi_over_180():

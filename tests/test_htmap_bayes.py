@@ -1,4 +1,4 @@
-"""The Bayes filter (HTMAP.md §1.7) against literal ports of the reference's loops."""
+"""The Bayes filter (docs/htmap_reference.md §1.7) against literal ports of the reference's loops."""
 
 from __future__ import annotations
 

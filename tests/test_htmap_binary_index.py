@@ -1,4 +1,4 @@
-"""The per-location binary index (HTMAP.md §1.5) and Location, against literal ports."""
+"""The per-location binary index (docs/htmap_reference.md §1.5) and Location, against literal ports."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""HTMap's PR protocol (HTMAP.md §4.2) against a literal loop implementation, and location statistics."""
+"""HTMap's PR protocol (docs/htmap_reference.md §4.2) against a literal loop implementation, and location
+statistics."""
 
 from __future__ import annotations
 
@@ -162,7 +163,7 @@ def test_location_statistics() -> None:
     assert continuity(np.zeros(0, np.int64)) != continuity(np.zeros(0, np.int64))  # NaN without locations
 
 
-# -- FPLC and distinctiveness (HTMAP.md §4.3) ---------------------------------------------------------
+# -- FPLC and distinctiveness (docs/htmap_reference.md §4.3) -------------------------------------
 def trace(i: int, filter_size: int, active: int, llc_ids: list[int]) -> dict[str, Any]:
     """A mapper trace line with only what FPLC reads filled in meaningfully."""
     return {"image": i, "filter_size": filter_size, "active": active, "llc_ids": llc_ids,

@@ -1,4 +1,4 @@
-"""The mapper (HTMAP.md §1.4) on a small synthetic route that revisits its first part.
+"""The mapper (docs/htmap_reference.md §1.4) on a small synthetic route that revisits its first part.
 
 Global descriptors are a smooth function of the position plus noise; each place has landmarks with
 their own binary descriptors, seen (with a few flipped bits) from 2 places either side; the stand-in

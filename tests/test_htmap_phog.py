@@ -13,7 +13,7 @@ from odoviz_server.htmap.phog import phog, phog_dim
 
 
 def _loop_phog(bgr: np.ndarray, nbins: int, levels: int) -> np.ndarray:
-    """A literal, cell-by-cell PHOG (HTMAP.md §3.1) to check the vectorised one's layout."""
+    """A literal, cell-by-cell PHOG (docs/htmap_reference.md §3.1) to check the vectorised one's layout."""
     gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
     mean = gray.mean()
     edges = cv2.Canny(cv2.blur(gray, (3, 3)), 0.66 * mean, 1.33 * mean) > 0

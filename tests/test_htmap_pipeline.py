@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from odoviz_server.curation import sample
+from odoviz_server.curation.exports import Traversal
+from odoviz_server.curation.pipelines import sample
 from odoviz_server.errors import ConfError, ParseError
-from odoviz_server.exports import Traversal
 from odoviz_server.htmap.groundtruth import read_gt_csv
 from odoviz_server.htmap.mapper import MappingCancelled
 from odoviz_server.htmap.params import LAUNCH_DEFAULTS
@@ -29,9 +29,9 @@ from odoviz_server.htmap.records import ImageRecord
 from odoviz_server.htmap.results import find_result_sets, load_result, read_times
 from odoviz_server.htmap.simulate import kitti_descriptors as simulated_kitti
 from odoviz_server.htmap.trace import read_trace
-from odoviz_server.images import pose_image_ref
+from odoviz_server.model.pose_images import pose_image_ref
+from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.registry import build_registry
-from odoviz_server.store import TrajectoryStore
 
 DEMO_RUN = "oxford_robotcar/2014-11-14-12-05-31/gps/ins.csv"
 DISC_RECENT = 20

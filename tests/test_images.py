@@ -8,11 +8,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from odoviz_server.parsers.robotcar_ins import RobotCarInsParser
 
 from odoviz_server.demo.render import bayer_gbrg
 from odoviz_server.errors import ConfError, NotFoundError, ParseError, PathError
-from odoviz_server.images import (
+from odoviz_server.model.pose_images import (
     BAYER_TO_RGB,
     PLACEHOLDER_SIZE,
     ImageCache,
@@ -24,8 +23,9 @@ from odoviz_server.images import (
     pose_image_ref,
     pose_jpeg,
 )
+from odoviz_server.model.trajectory_store import LoadedTrajectory, TrajectoryStore
+from odoviz_server.parsers.robotcar_ins import RobotCarInsParser
 from odoviz_server.registry import build_registry
-from odoviz_server.store import LoadedTrajectory, TrajectoryStore
 
 #: Four flat colour blocks (RGB), 16×16 pixels each: demosaicing is exact away from the block edges.
 BLOCKS = ((255, 0, 0), (0, 255, 0), (0, 0, 255), (250, 200, 40))

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from odoviz_server import interpolate as ip
-from odoviz_server.rotations import euler_zyx_to_wxyz, yaw_deg_from_wxyz
+from odoviz_server.model import interpolate as ip
+from odoviz_server.model.rotations import euler_zyx_to_wxyz, yaw_deg_from_wxyz
 
 T0 = 1418235094380671  # a real 16-digit RobotCar timestamp: float32 could not hold it
 

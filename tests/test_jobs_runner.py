@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict
 from odoviz_server.errors import ConfError, NotFoundError, PathError, PluginError
 from odoviz_server.jobs import JobKind, JobRecord, JobRunner, JobStateError
 from odoviz_server.jobs.kinds import InputSpec
+from odoviz_server.settings import Settings
 
 DEADLINE_S = 60.0  # only so that a broken runner fails the test instead of hanging it
 
@@ -87,7 +88,31 @@ class InputKind(JobKind):
                 for name, path in inputs.items()}
 
 
-TEST_KINDS = (StepsKind, CrashKind, PartialKind, InputKind)
+_BUILT = 0  # registries this process built (each worker process has its own count)
+
+
+def counting_registry(plugin_dirs: Any) -> dict[str, Any]:
+    """A stand-in registry factory (module level: it is pickled into the worker by name)."""
+    global _BUILT
+    _BUILT += 1
+    return {"plugin_dirs": [str(p) for p in plugin_dirs], "builds": _BUILT, "pid": os.getpid()}
+
+
+class EnvKind(JobKind):
+    """Returns what the job sees of the server: its settings and its registry."""
+
+    name = "env"
+
+    def run(self, params: None, inputs: dict[str, Path], workdir: Path, reporter: Any) -> dict[str, Any]:
+        env = reporter.env
+        return {"data_root": str(env.data_root), "workers": env.settings.job_workers, **env.registry()}
+
+
+TEST_KINDS = (StepsKind, CrashKind, PartialKind, InputKind, EnvKind)
+
+
+def settings(state_dir: Path, data_root: Path, workers: int = 1) -> Settings:
+    return Settings(data_root=data_root, state_dir=state_dir, job_workers=workers)
 
 
 def finished(runner: JobRunner, job_id: str) -> JobRecord:
@@ -118,7 +143,7 @@ def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def runner(tmp_path_factory: pytest.TempPathFactory, data_root: Path) -> Iterator[JobRunner]:
     """One runner with a single worker for the module (its worker process is reused)."""
-    r = JobRunner(tmp_path_factory.mktemp("state"), data_root, TEST_KINDS, max_workers=1, grace_s=10.0)
+    r = JobRunner(settings(tmp_path_factory.mktemp("state"), data_root), TEST_KINDS, grace_s=10.0)
     r.start()
     yield r
     r.stop()
@@ -232,7 +257,7 @@ def test_cancel_a_queued_job(runner):
 
 
 def test_hard_cancel_kills_a_job_that_ignores_it(tmp_path, data_root):
-    runner = JobRunner(tmp_path, data_root, TEST_KINDS, max_workers=1, grace_s=0.2)
+    runner = JobRunner(settings(tmp_path, data_root), TEST_KINDS, grace_s=0.2)
     try:
         record = runner.submit("steps", {"n": 2, "block": True, "ignore_cancel": True})
         wait_for(runner, record.id, lambda r: r.status == "running" and "step 0" in r.log_tail)
@@ -245,12 +270,12 @@ def test_hard_cancel_kills_a_job_that_ignores_it(tmp_path, data_root):
 
 
 def test_stop_marks_running_jobs_interrupted_and_a_new_runner_sees_them(tmp_path, data_root):
-    runner = JobRunner(tmp_path, data_root, TEST_KINDS, max_workers=1, grace_s=0.2)
+    runner = JobRunner(settings(tmp_path, data_root), TEST_KINDS, grace_s=0.2)
     running = runner.submit("steps", {"n": 2, "block": True, "ignore_cancel": True})
     queued = runner.submit("steps", {"n": 1})
     wait_for(runner, running.id, lambda r: r.status == "running")
     runner.stop()
-    again = JobRunner(tmp_path, data_root, TEST_KINDS, max_workers=1)
+    again = JobRunner(settings(tmp_path, data_root), TEST_KINDS)
     try:
         for job_id in (running.id, queued.id):
             record = again.get(job_id)
@@ -265,26 +290,57 @@ def test_two_kinds_with_one_name_are_refused(tmp_path):
         name = "steps"
 
     with pytest.raises(PluginError, match="'steps' registered twice"):
-        JobRunner(tmp_path, tmp_path, [StepsKind, Other])
+        JobRunner(settings(tmp_path, tmp_path), [StepsKind, Other])
 
 
 def test_kinds_describe_their_parameters_and_inputs(runner):
     kinds = {k["name"]: k for k in runner.kinds()}
-    assert {"sample", "steps", "crash", "partial", "inputs"} <= set(kinds)
+    # Only the kinds it was given: the built-in ones (e.g. "sample") come from plugins through the registry.
+    assert {"steps", "crash", "partial", "inputs"} <= set(kinds) and "sample" not in kinds
     assert "n" in kinds["steps"]["params_schema"]["properties"]
     assert kinds["inputs"]["inputs"][1] == {"name": "folder", "description": "a folder", "required": False,
                                            "type": "dir"}
-    assert kinds["sample"]["inputs"][0]["name"] == "trajectory"
 
 
 def test_another_runner_on_the_same_state_dir_cancels_through_the_database(runner, data_root):
     """``odoviz jobs cancel`` beside a server: the request is a flag the owning runner acts on."""
     record = runner.submit("steps", {"n": 2, "block": True})
     wait_for(runner, record.id, lambda r: r.status == "running")
-    other = JobRunner(runner.state_dir, data_root, TEST_KINDS)
+    other = JobRunner(settings(runner.state_dir, data_root, workers=2), TEST_KINDS)
     try:
         assert other.get(record.id).status == "running"  # the first runner is alive: not interrupted
         assert other.cancel(record.id).cancel_requested
         assert finished(runner, record.id).status == "cancelled"
     finally:
         other.stop()
+
+
+def test_jobs_get_the_settings_and_one_registry_per_worker_process(tmp_path, data_root):
+    plugins = tmp_path / "plugins"
+    plugins.mkdir()
+    given = Settings(data_root=data_root, state_dir=tmp_path / "state", plugin_dirs=[plugins], job_workers=1)
+    runner = JobRunner(given, TEST_KINDS, registry_factory=counting_registry)
+    try:
+        assert runner.env.settings == given
+        first, second = (finished(runner, runner.submit("env").id) for _ in range(2))
+        assert first.status == second.status == "succeeded", (first.error, second.error)
+        assert first.summary == second.summary  # the second job reused the worker's registry
+        assert first.summary is not None and first.summary["pid"] != os.getpid()
+        assert first.summary == {"data_root": str(data_root), "workers": 1, "plugin_dirs": [str(plugins)],
+                                 "builds": 1, "pid": first.summary["pid"]}
+    finally:
+        runner.stop()
+
+
+def test_a_runner_without_a_registry_factory_says_so_to_a_job_that_asks(runner):
+    record = finished(runner, runner.submit("env").id)
+    assert record.status == "failed" and "no plugin registry" in (record.error or "")
+
+
+def test_the_worker_count_comes_from_the_settings(tmp_path):
+    runner = JobRunner(Settings(data_root=tmp_path, state_dir=tmp_path, job_workers=3))
+    try:
+        runner.start()
+        assert getattr(runner.executor, "max_workers", None) == 3
+    finally:
+        runner.stop()

@@ -11,7 +11,8 @@ import pytest
 
 from odoviz_server.errors import ConfError, NotFoundError
 from odoviz_server.jobs import JobRunner, JobStore
-from odoviz_server.jobs.store import SCHEMA_VERSION
+from odoviz_server.jobs.job_store import SCHEMA_VERSION
+from odoviz_server.settings import Settings
 
 
 @pytest.fixture()
@@ -90,7 +91,7 @@ def test_restart_marks_jobs_of_dead_runners_interrupted(tmp_path):
     alive = store.create("sample", {}, {}, "live-runner")
     store.update(alive.id, status="running")
     store.heartbeat("live-runner", socket.gethostname(), os.getpid())  # this very process: alive
-    runner = JobRunner(tmp_path, tmp_path)
+    runner = JobRunner(Settings(data_root=tmp_path, state_dir=tmp_path))
     try:
         runner.start()
         assert runner.get(running.id).status == "interrupted"

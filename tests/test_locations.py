@@ -1,4 +1,5 @@
-"""Locations, location classes and the online batch sampler (odoviz_server/locations.py, METHODS §4)."""
+"""Locations, location classes and the online batch sampler (odoviz_server/curation/locations.py,
+docs/methods.md §4)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from odoviz_server.errors import ConfError
-from odoviz_server.locations import (
+from odoviz_server.curation.locations import (
     BatchSampler,
     Item,
     LocationClass,
@@ -22,8 +22,9 @@ from odoviz_server.locations import (
     max_separated,
     triplet_counts,
 )
+from odoviz_server.errors import ConfError
+from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 from odoviz_server.registry import Registry
-from odoviz_server.trajectory import Trajectory, TrajectoryMeta
 
 META = TrajectoryMeta(dataset="test", parser="test", parser_version="1")
 
@@ -39,7 +40,7 @@ def _traj(x: list[float], headings: list[float] | None = None, valid: list[bool]
 
 
 def _loop(steps_m: list[float], steps_deg: list[float], d_loc: float, th_loc: float) -> list[int]:
-    """METHODS §4 written as the plain walk, for comparison."""
+    """docs/methods.md §4 written as the plain walk, for comparison."""
     ids, cur, d_acc, th_acc = [0], 0, 0.0, 0.0
     for dm, dd in zip(steps_m, steps_deg, strict=True):
         d_acc, th_acc = d_acc + dm, th_acc + dd
@@ -104,7 +105,7 @@ def test_real_robotcar_run(registry: Registry, shared_data: Path) -> None:
     assert ids.min() == 0 and np.all(np.diff(ids) >= 0)
     n = int(ids.max()) + 1
     # No location spans much more than d_loc; count at least the path length over ~1.x m.
-    from odoviz_server.geo import path_length_m
+    from odoviz_server.model.geo import path_length_m
     assert n >= path_length_m(gps_lla=t.gps_lla) / 2.0
     coarse = discretise(t, 5.0, math.inf)
     assert coarse.max() < ids.max()

@@ -1,4 +1,4 @@
-"""Pose correspondences across traversals (odoviz_server/matching.py, METHODS.md §3, Eq. 3.1).
+"""Pose correspondences across traversals (odoviz_server/curation/matching.py, docs/methods.md §3, Eq. 3.1).
 
 ``brute_force`` below is the reference implementation: all pairs, plain loops, written for clarity.
 The property tests check that the indexed ``match_poses`` agrees with it on random trajectories.
@@ -14,13 +14,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from odoviz_server import matching
+from odoviz_server.curation import matching
+from odoviz_server.curation.matching import Matches, MatchParams, match_poses, match_traversals
+from odoviz_server.curation.sampling import adaptive_sample
 from odoviz_server.errors import ConfError
-from odoviz_server.geo import EARTH_RADIUS_M, haversine_m, heading_difference_deg
-from odoviz_server.matching import Matches, MatchParams, match_poses, match_traversals
+from odoviz_server.model.geo import EARTH_RADIUS_M, haversine_m, heading_difference_deg
+from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 from odoviz_server.registry import Registry
-from odoviz_server.sampling import adaptive_sample
-from odoviz_server.trajectory import Trajectory, TrajectoryMeta
 
 RUN_1210 = "oxford_robotcar/2014-12-10-18-10-50/gps/ins.csv"
 RUN_1202 = "oxford_robotcar/2014-12-02-15-30-08/gps/ins.csv"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
-from odoviz_server.memo import Memo
+from odoviz_server.model.memo import Memo
 
 
 def test_computes_once_and_evicts_the_oldest():

@@ -15,7 +15,7 @@ from sklearn.cluster import KMeans
 from sklearn.metrics import average_precision_score, normalized_mutual_info_score, roc_auc_score
 
 from odoviz_server.errors import ConfError
-from odoviz_server.metrics import (
+from odoviz_server.review.metrics import (
     average_precision,
     classical_mds,
     descriptor_metrics,
@@ -28,7 +28,7 @@ from odoviz_server.metrics import (
     tp_from_labels,
     tp_from_positions,
 )
-from odoviz_server.retrieval import find_epochs, load_epoch
+from odoviz_server.review.readers import find_epochs, load_epoch
 
 EMBEDDINGS = "oxford_robotcar/odoviz_robotcar_embeddings"
 

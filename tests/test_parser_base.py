@@ -7,7 +7,7 @@ import math
 import pytest
 
 from odoviz_server.errors import ConfError
-from odoviz_server.parser import Parser, SamplingDefaults
+from odoviz_server.model.parser_base import Parser, SamplingDefaults
 
 
 class Dummy(Parser):

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from odoviz_server.errors import ConfError, ParseError
-from odoviz_server.geo import haversine_m
-from parsers.bdd100k import Bdd100kParser
+from odoviz_server.model.geo import haversine_m
+from odoviz_server.parsers.bdd100k import Bdd100kParser
 
 PARSER = Bdd100kParser()
 T0 = 1503833985000

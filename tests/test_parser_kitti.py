@@ -11,9 +11,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from odoviz_server.errors import ConfError, ParseError
-from odoviz_server.rotations import euler_zyx_to_matrix, wxyz_to_matrix
-from odoviz_server.summary import summarize
-from parsers.kitti import KittiParser
+from odoviz_server.model.rotations import euler_zyx_to_matrix, wxyz_to_matrix
+from odoviz_server.model.summary import summarize
+from odoviz_server.parsers.kitti import KittiParser
 
 PARSER = KittiParser()
 IDENTITY = "1 0 0 {x} 0 1 0 0 0 0 1 {z}"

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from odoviz_server.errors import ConfError, ParseError
-from odoviz_server.summary import summarize
-from parsers.new_college import NewCollegeParser
+from odoviz_server.model.summary import summarize
+from odoviz_server.parsers.new_college import NewCollegeParser
 
 PARSER = NewCollegeParser()
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from odoviz_server.errors import ConfError, ParseError
-from odoviz_server.rotations import wxyz_to_matrix
-from parsers.nvm import NvmParser
+from odoviz_server.model.rotations import wxyz_to_matrix
+from odoviz_server.parsers.nvm import NvmParser
 
 PARSER = NvmParser()
 CAM = "img{i}.jpg 1000 1 0 0 0 {i} 0 0 0 0"

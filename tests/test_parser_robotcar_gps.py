@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from odoviz_server.parsers.robotcar_gps import COLUMNS, course_over_ground_deg
 
 from odoviz_server.errors import ParseError
-from odoviz_server.geo import lla_to_enu
+from odoviz_server.model.geo import lla_to_enu
+from odoviz_server.parsers.robotcar_gps import COLUMNS, course_over_ground_deg
 from odoviz_server.registry import Registry
 
 RUNS = {"oxford_robotcar/2014-12-10-18-10-50": 11_967, "oxford_robotcar/2014-12-02-15-30-08": 11_832}

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from odoviz_server.parsers import _robotcar
-from odoviz_server.parsers.robotcar_ins import COLUMNS
 
 from odoviz_server.errors import ConfError, NotFoundError, ParseError
-from odoviz_server.geo import haversine_m, lla_to_enu
-from odoviz_server.parser import Offsets
+from odoviz_server.model.geo import haversine_m, lla_to_enu
+from odoviz_server.model.parser_base import Offsets
+from odoviz_server.model.rotations import euler_zyx_to_wxyz
+from odoviz_server.parsers import _robotcar
+from odoviz_server.parsers.robotcar_ins import COLUMNS
 from odoviz_server.registry import Registry
-from odoviz_server.rotations import euler_zyx_to_wxyz
 
 RUN_1210 = "oxford_robotcar/2014-12-10-18-10-50"
 RUN_1202 = "oxford_robotcar/2014-12-02-15-30-08"

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from odoviz_server.parsers.robotcar_vo import COLUMNS, chain, relative_transforms
 
 from odoviz_server.errors import ParseError
+from odoviz_server.model.rotations import euler_zyx_to_matrix
+from odoviz_server.parsers.robotcar_vo import COLUMNS, chain, relative_transforms
 from odoviz_server.registry import Registry
-from odoviz_server.rotations import euler_zyx_to_matrix
 
 HEADER = ",".join(COLUMNS)
 T0 = 1418381798076682

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from odoviz_server.errors import ConfError, ParseError
-from odoviz_server.geo import lla_to_enu
-from parsers.st_lucia import StLuciaParser
+from odoviz_server.model.geo import lla_to_enu
+from odoviz_server.parsers.st_lucia import StLuciaParser
 
 PARSER = StLuciaParser()
 T = 1250665500  # 2009-08-19, seconds

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from odoviz_server.errors import ConfError, ParseError
-from parsers.tum import TumParser
+from odoviz_server.parsers.tum import TumParser
 
 PARSER = TumParser()
 LINES = ["# timestamp tx ty tz qx qy qz qw",

@@ -13,8 +13,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from odoviz_server.errors import OdovizError
+from odoviz_server.model.trajectory import Trajectory
 from odoviz_server.registry import build_registry
-from odoviz_server.trajectory import Trajectory
 
 REGISTRY = build_registry(use_entry_points=False)
 

@@ -13,14 +13,15 @@ import numpy as np
 import pytest
 import test_viewer_offsets_panel as stand_in
 from fastapi.testclient import TestClient
-from test_images import BLOCKS, block_centres, blocks_rgb, mosaic
+from test_api_images import decode
+from test_images import blocks_rgb, mosaic
 
-from odoviz_server import review_service as svc
 from odoviz_server.app import create_app
-from odoviz_server.memo import Memo
-from odoviz_server.metrics import epoch_metrics
+from odoviz_server.model.memo import Memo
 from odoviz_server.registry import build_registry
-from odoviz_server.retrieval import anchor_top_k, find_epochs, load_epoch, load_image_index
+from odoviz_server.review import service as svc
+from odoviz_server.review.metrics import epoch_metrics
+from odoviz_server.review.readers import anchor_top_k, find_epochs, load_epoch, load_image_index
 from odoviz_server.settings import Settings
 from odoviz_server.viewer.session import Session, ViewerContext
 
@@ -97,10 +98,6 @@ def test_unknown_epoch_and_bad_folders(real: TestClient) -> None:
 
 
 # -- images of the data root ---------------------------------------------------------------------
-def decode(content: bytes) -> np.ndarray:
-    return cv2.cvtColor(cv2.imdecode(np.frombuffer(content, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-
-
 @pytest.fixture()
 def root(tmp_path: Path) -> Path:
     root = tmp_path / "data"
@@ -110,39 +107,6 @@ def root(tmp_path: Path) -> Path:
     raw.mkdir(parents=True)
     cv2.imwrite(str(raw / "1.png"), mosaic(blocks_rgb(64, 64), "GBRG"))
     return root
-
-
-def test_real_jpeg_thumbnail_cached_with_etag(root: Path, tmp_path: Path) -> None:
-    client = make_client(root, tmp_path / "state")
-    r = client.get("/api/images/pics/blocks.jpg", params={"max_size": 32})
-    assert r.status_code == 200 and "x-odoviz-placeholder" not in r.headers
-    image = decode(r.content)
-    assert image.shape == (32, 32, 3)
-    assert all(np.abs(np.subtract(g, w)).max() <= 12 for g, w in zip(block_centres(image), BLOCKS, strict=True))
-    again = client.get("/api/images/pics/blocks.jpg", params={"max_size": 32},
-                       headers={"If-None-Match": r.headers["etag"]})
-    assert again.status_code == 304
-    assert len(client.app.state.image_cache) == 1  # type: ignore[attr-defined]
-
-
-def test_raw_robotcar_png_is_demosaiced(root: Path, tmp_path: Path) -> None:
-    client = make_client(root, tmp_path / "state")
-    r = client.get("/api/images/oxford_robotcar/run/stereo/centre/1.png")
-    assert r.status_code == 200
-    assert all(np.abs(np.subtract(g, w)).max() <= 12
-               for g, w in zip(block_centres(decode(r.content)), BLOCKS, strict=True))
-    shutil.copy(root / "oxford_robotcar/run/stereo/centre/1.png", root / "pics" / "grey.png")
-    grey = decode(client.get("/api/images/pics/grey.png").content)  # not under a camera folder: grey
-    assert np.abs(grey[..., 0].astype(int) - grey[..., 2]).max() <= 3
-
-
-def test_bayer_is_recognised_by_camera_folder() -> None:
-    from odoviz_server.api.images import raw_bayer_pattern
-
-    assert raw_bayer_pattern("oxford_robotcar/r/stereo/centre/1.png") == "GBRG"
-    assert raw_bayer_pattern("r/mono_rear/1.png") == "RGGB"
-    assert raw_bayer_pattern("oxford_robotcar/r/stereo/centre/1.jpg") is None
-    assert raw_bayer_pattern("r/stereo/1.png") is None and raw_bayer_pattern("stereo/centre") is None
 
 
 def test_image_paths_resolve_next_to_the_file_first(root: Path) -> None:

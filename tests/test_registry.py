@@ -9,11 +9,12 @@ import pytest
 
 from odoviz_server import registry as reg
 from odoviz_server.errors import PluginError, UnknownParserError
+from odoviz_server.jobs.kinds import JobKind
 
 ROOT = Path(__file__).resolve().parents[1]
 
 PLUGIN = '''
-from odoviz_server.parser import Parser
+from odoviz_server.model.parser_base import Parser
 
 class LabParser(Parser):
     name = "{name}"
@@ -112,3 +113,116 @@ def test_every_builtin_parser_has_a_row_in_the_parser_docs(registry):
     doc = (ROOT / "docs" / "parsers.md").read_text()
     for name in registry.parsers:
         assert f"| `{name}` |" in doc, f"parser {name} has no row in docs/parsers.md"
+
+
+# -- the hooks refuse a plugin author's mistakes, naming the plugin and what was given ------------
+def mine() -> reg.Registry:
+    registry = reg.Registry()
+    registry._current = "mine"
+    return registry
+
+
+def test_add_router_needs_an_api_router() -> None:
+    import types
+
+    from fastapi import APIRouter, FastAPI
+
+    registry = mine()
+    with pytest.raises(PluginError, match=r"plugin 'mine': add_router needs a fastapi.APIRouter, got <module"):
+        registry.add_router(types.ModuleType("routes"))  # type: ignore[arg-type]
+    with pytest.raises(PluginError, match=r"got <function .*\(function\)"):
+        registry.add_router(test_add_router_needs_an_api_router)  # type: ignore[arg-type]
+    with pytest.raises(PluginError, match="a FastAPI app: register an APIRouter"):
+        registry.add_router(FastAPI())  # type: ignore[arg-type]
+    registry.add_router(APIRouter())
+    with pytest.raises(PluginError, match="two routers"):
+        registry.add_router(APIRouter())
+
+
+class Counted(JobKind):
+    name = "counted"
+
+    def run(self, params, inputs, workdir, reporter):  # type: ignore[no-untyped-def]
+        return {}
+
+
+class NoRun(JobKind):
+    name = "norun"
+
+
+class Capital(Counted):
+    name = "Capital"
+
+
+def test_add_job_kind_needs_a_module_level_job_kind_class() -> None:
+    registry = mine()
+    with pytest.raises(PluginError, match=r"plugin 'mine': add_job_kind needs a JobKind subclass, got .*Counted "
+                                          r"object.*the class, not an instance"):
+        registry.add_job_kind(Counted())  # type: ignore[arg-type]
+    with pytest.raises(PluginError, match=r"plugin 'mine': add_job_kind: a job kind must be a JobKind subclass, "
+                                          r"got <class 'int'>"):
+        registry.add_job_kind(int)  # type: ignore[arg-type]
+    with pytest.raises(PluginError, match="'Capital' must be lower case"):
+        registry.add_job_kind(Capital)
+    with pytest.raises(PluginError, match="'norun' does not implement run"):
+        registry.add_job_kind(NoRun)
+
+    class Local(Counted):
+        name = "local"
+
+    with pytest.raises(PluginError, match="defined inside a function"):
+        registry.add_job_kind(Local)
+    registry.add_job_kind(Counted)
+    assert registry.job_kinds == {"counted": Counted}
+    with pytest.raises(PluginError, match="'counted' registered twice"):
+        registry.add_job_kind(Counted)
+
+
+def test_add_static_needs_an_absolute_existing_folder(tmp_path: Path) -> None:
+    registry = mine()
+    (tmp_path / "page.html").write_text("<p>hi</p>")
+    with pytest.raises(PluginError, match=r"plugin 'mine': add_static needs a folder path, got 42 \(int\)"):
+        registry.add_static(42)  # type: ignore[arg-type]
+    with pytest.raises(PluginError, match="absolute folder path .* got 'static'"):
+        registry.add_static(Path("static"))
+    with pytest.raises(PluginError, match="is not an existing folder"):
+        registry.add_static(tmp_path / "missing")
+    with pytest.raises(PluginError, match="is not an existing folder"):
+        registry.add_static(tmp_path / "page.html")
+    with pytest.raises(PluginError, match="page 'none.html' is not a file of"):
+        registry.add_static(tmp_path, page="none.html")
+    (tmp_path / "sub").mkdir()
+    with pytest.raises(PluginError, match="page '../page.html' is not a file of"):
+        registry.add_static(tmp_path / "sub", page="../page.html")
+    registry.add_static(tmp_path, page="page.html")
+    with pytest.raises(PluginError, match="two static folders"):
+        registry.add_static(tmp_path)
+    assert registry.static == {"mine": tmp_path.resolve()}
+
+
+def test_a_plugin_folder_file_ships_a_page(tmp_path: Path) -> None:
+    (tmp_path / "lab_page.py").write_text(STATIC_PLUGIN)
+    (tmp_path / "lab_page_static").mkdir()
+    (tmp_path / "lab_page_static" / "index.html").write_text("<h1>lab</h1>")
+    r = reg.build_registry([tmp_path], use_entry_points=False)
+    record = r.plugins[-1]
+    assert record.provides == ("static",) and record.static_url == "/plugins/lab_page/"
+    assert record.page == "/plugins/lab_page/index.html"
+    assert r.static["lab_page"] == (tmp_path / "lab_page_static").resolve()
+
+
+STATIC_PLUGIN = '''
+from pathlib import Path
+
+def register(registry):
+    registry.add_static(Path(__file__).parent / "lab_page_static", page="index.html")
+'''
+
+
+def test_builtin_features_register_only_through_the_hooks(registry: reg.Registry) -> None:
+    """Each built-in feature is one plugin; what it provides is what a lab's plugin could."""
+    provides = {p.name: p.provides for p in registry.plugins if p.source == "builtin"}
+    assert provides["retrieval_review"] == ("router", "viewer panel", "static")
+    assert provides["htmap"] == ("router", "job kind:htmap", "viewer panel")
+    assert provides["curation_jobs"] == ("job kind:sample",)
+    assert "htmap_overlay" not in provides and "htmap_mapper" not in provides

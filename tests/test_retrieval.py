@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from odoviz_server.descriptors import load_descriptors
 from odoviz_server.errors import NotFoundError, ParseError
-from odoviz_server.retrieval import (
+from odoviz_server.review.descriptors import load_descriptors
+from odoviz_server.review.readers import (
     anchor_top_k,
     check_epoch_images,
     epoch_number,

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from odoviz_server import rotations as rot
+from odoviz_server.model import rotations as rot
 
 angles = st.floats(-np.pi, np.pi, allow_nan=False)
 

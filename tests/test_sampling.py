@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from odoviz_server.curation.sampling import adaptive_sample, sample_steps, steps_of
 from odoviz_server.errors import ConfError
-from odoviz_server.geo import heading_difference_deg
-from odoviz_server.sampling import adaptive_sample, sample_steps, steps_of
-from odoviz_server.trajectory import Trajectory, TrajectoryMeta
+from odoviz_server.model.geo import heading_difference_deg
+from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 
 META = TrajectoryMeta(dataset="test", parser="test", parser_version="1")
 
@@ -30,7 +30,7 @@ def line(n, step=1.0, heading=0.0):
 
 
 def algorithm_1(step_m, step_deg, every_m, every_deg):
-    """The literal loop of Algorithm 1 (METHODS.md §2), for comparison."""
+    """The literal loop of Algorithm 1 (docs/methods.md §2), for comparison."""
     kept, d_acc, th_acc = [0], 0.0, 0.0
     for i, (d, th) in enumerate(zip(step_m, step_deg, strict=True), start=1):
         d_acc += d

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 from odoviz_server.errors import ConfError, NotFoundError, OdovizError, ParseError, UnknownParserError
-from odoviz_server.parser import Parser, Progress, no_progress
+from odoviz_server.model.parser_base import Parser, Progress, no_progress
+from odoviz_server.model.trajectory import PointCloud, Trajectory, TrajectoryMeta
+from odoviz_server.model.trajectory_store import LoadedTrajectory, TrajectoryStore, cache_key, read_npz, stamp
 from odoviz_server.registry import Registry
 from odoviz_server.settings import Settings, settings_from_env
-from odoviz_server.store import LoadedTrajectory, TrajectoryStore, cache_key, read_npz, stamp
-from odoviz_server.trajectory import PointCloud, Trajectory, TrajectoryMeta
 
 
 class SpyParser(Parser):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from odoviz_server.errors import ParseError
-from odoviz_server.textio import load_table, read_bytes, read_head, require_finite, require_increasing
+from odoviz_server.io.textio import load_table, read_bytes, read_head, require_finite, require_increasing
 
 P = Path("t.csv")
 HEADER = b"a,b,c\n"

@@ -15,8 +15,8 @@ from tile_server import serve_tiles, tile_png, tile_rgb
 
 from odoviz_server.errors import ConfError
 from odoviz_server.settings import OSM_TILES, settings_from_env
-from odoviz_server.tiles import TILE_PX, TileSource, fitting_zoom, tile_map, world_pixels
 from odoviz_server.viewer.minimap import TRACK_RGB, Minimap
+from odoviz_server.viewer.tiles import TILE_PX, TileSource, fitting_zoom, tile_map, world_pixels
 
 #: A stretch of Oxford (lon, lat), about 1.4 km × 0.9 km.
 OXFORD = np.array([[-1.2600, 51.7520], [-1.2500, 51.7560], [-1.2400, 51.7600]])

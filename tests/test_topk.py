@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from odoviz_server.errors import ConfError
-from odoviz_server.topk import _plan, top_k
+from odoviz_server.review.topk import _plan, top_k
 
 
 def brute(q: np.ndarray, d: np.ndarray, k: int, *, cosine: bool = False,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from odoviz_server.errors import OdovizError
-from odoviz_server.trajectory import PointCloud, Trajectory, TrajectoryMeta
+from odoviz_server.model.trajectory import PointCloud, Trajectory, TrajectoryMeta
 
 META = TrajectoryMeta(dataset="test", parser="tum", parser_version="1")
 

@@ -4,6 +4,7 @@ line per match at the layers' scene positions, and exports a data loader reads b
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -12,13 +13,13 @@ import numpy as np
 import orjson
 import pytest
 
-from odoviz_server import curation
-from odoviz_server.api.curation import cached_steps
-from odoviz_server.exports import Traversal
-from odoviz_server.matching import MatchParams
-from odoviz_server.memo import Memo
+from odoviz_server.curation import pipelines as curation
+from odoviz_server.curation.exports import Traversal
+from odoviz_server.curation.matching import MatchParams
+from odoviz_server.curation.pipelines import cached_steps
+from odoviz_server.model.memo import Memo
+from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.registry import build_registry
-from odoviz_server.store import TrajectoryStore
 from odoviz_server.viewer.curation_panel import NONE, CurationPanel, match_segments
 from odoviz_server.viewer.layers import TrajectoryLayer, View
 
@@ -46,6 +47,13 @@ class Fake:
         return add
 
 
+def curation_panel(gui: Any, scene: Any, layers: Callable[[], list[TrajectoryLayer]],
+                   download: Callable[[str, bytes], object], data_root: Path) -> CurationPanel:
+    """The Curation folder on stand-ins for the parts of a tab's PanelContext it uses."""
+    context = SimpleNamespace(gui=gui, scene=scene, layers=layers, download=download, data_root=data_root)
+    return CurationPanel(context)  # type: ignore[arg-type]
+
+
 def test_match_segments_join_matched_queries_only() -> None:
     ref = np.arange(12.0).reshape(4, 3)
     tgt = -np.arange(9.0).reshape(3, 3)
@@ -70,7 +78,7 @@ def layers(shared_data: Path, tmp_path: Path) -> list[TrajectoryLayer]:
 
 def test_match_draws_one_line_per_match_and_exports(layers: list[TrajectoryLayer], shared_data: Path) -> None:
     gui, scene, downloads = Fake(), Fake(), []
-    panel = CurationPanel(gui, scene, lambda: layers, lambda name, data: downloads.append((name, data)), shared_data)
+    panel = curation_panel(gui, scene, lambda: layers, lambda name, data: downloads.append((name, data)), shared_data)
     assert panel.match() is None and "second traversal" in panel.status.content  # no target chosen yet
     panel.refresh_targets()
     assert panel.target.options == (layers[1].label,) and panel.target.value == layers[1].label
@@ -101,7 +109,7 @@ def test_match_draws_one_line_per_match_and_exports(layers: list[TrajectoryLayer
 
 def test_without_a_second_trajectory_nothing_is_drawn(layers: list[TrajectoryLayer], shared_data: Path) -> None:
     gui, scene = Fake(), Fake()
-    panel = CurationPanel(gui, scene, lambda: layers[:1], lambda *_: None, shared_data)
+    panel = curation_panel(gui, scene, lambda: layers[:1], lambda *_: None, shared_data)
     panel.refresh_targets()
     assert panel.target.options == (NONE,) and panel.match() is None
     assert panel.export_correspondences() is None and panel.export_location_classes() is None
@@ -110,7 +118,7 @@ def test_without_a_second_trajectory_nothing_is_drawn(layers: list[TrajectoryLay
 
 def test_lines_follow_time_on_z(layers: list[TrajectoryLayer], shared_data: Path) -> None:
     scene = Fake()
-    panel = CurationPanel(Fake(), scene, lambda: layers, lambda *_: None, shared_data)
+    panel = curation_panel(Fake(), scene, lambda: layers, lambda *_: None, shared_data)
     panel.refresh_targets()
     found = panel.match()
     assert found is not None
@@ -124,7 +132,7 @@ def test_lines_follow_time_on_z(layers: list[TrajectoryLayer], shared_data: Path
 
 
 def test_match_settings_change_the_match_and_the_export(layers: list[TrajectoryLayer], shared_data: Path) -> None:
-    panel = CurationPanel(Fake(), Fake(), lambda: layers, lambda *_: None, shared_data)
+    panel = curation_panel(Fake(), Fake(), lambda: layers, lambda *_: None, shared_data)
     panel.refresh_targets()
     assert panel.params() == MatchParams()
     loose = panel.match()
@@ -143,7 +151,7 @@ def test_match_settings_change_the_match_and_the_export(layers: list[TrajectoryL
 
 
 def test_match_settings_read_infinity_and_reject_bad_values(layers: list[TrajectoryLayer], shared_data: Path) -> None:
-    panel = CurationPanel(Fake(), Fake(), lambda: layers, lambda *_: None, shared_data)
+    panel = curation_panel(Fake(), Fake(), lambda: layers, lambda *_: None, shared_data)
     panel.refresh_targets()
     panel.settings["tau_loss"].value = 1e9
     assert panel.params().tau_loss == float("inf")
@@ -153,7 +161,7 @@ def test_match_settings_read_infinity_and_reject_bad_values(layers: list[Traject
 
 def test_clear_forgets_the_match_and_its_lines(layers: list[TrajectoryLayer], shared_data: Path) -> None:
     scene = Fake()
-    panel = CurationPanel(Fake(), scene, lambda: layers, lambda *_: None, shared_data)
+    panel = curation_panel(Fake(), scene, lambda: layers, lambda *_: None, shared_data)
     panel.refresh_targets()
     assert panel.match() is not None
     panel.clear()

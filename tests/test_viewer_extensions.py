@@ -65,11 +65,36 @@ def test_a_plugin_panel_hears_the_session(plugin_session: tuple[Session, list]) 
     assert events[-1] == ("close", [])
 
 
+class NoClose:
+    def __init__(self, context: object) -> None:
+        self.context = context
+
+    def redraw(self) -> None: ...
+
+    def layers_changed(self) -> None: ...
+
+
+class TwoArguments(NoClose):
+    def __init__(self, context: object, extra: object) -> None:
+        super().__init__(context)
+
+    def close(self) -> None: ...
+
+
 def test_the_hook_checks_its_argument() -> None:
     registry = Registry()
     registry._current = "mine"
-    with pytest.raises(PluginError, match="callable"):
+    with pytest.raises(PluginError, match=r"plugin 'mine': add_viewer_panel needs a callable factory\(context\) "
+                                          r"-> ViewerPanel, got 42 \(int\)"):
         registry.add_viewer_panel(42)  # type: ignore[arg-type]
-    registry.add_viewer_panel(lambda context: None)
+    with pytest.raises(PluginError, match=r"plugin 'mine': add_viewer_panel: the factory <lambda>\(\) must take one "
+                                          "argument, the tab's PanelContext"):
+        registry.add_viewer_panel(lambda: None)  # type: ignore[arg-type,misc]
+    with pytest.raises(PluginError, match=r"factory TwoArguments\(context.*, extra.*\) must take one"):
+        registry.add_viewer_panel(TwoArguments)  # type: ignore[arg-type]
+    with pytest.raises(PluginError, match="class NoClose lacks the ViewerPanel method[(]s[)] close"):
+        registry.add_viewer_panel(NoClose)  # type: ignore[arg-type]
+    assert registry.viewer_panels == {}
+    registry.add_viewer_panel(lambda context: None)  # type: ignore[arg-type,return-value]
     with pytest.raises(PluginError, match="two viewer panels"):
-        registry.add_viewer_panel(lambda context: None)
+        registry.add_viewer_panel(lambda context: None)  # type: ignore[arg-type,return-value]

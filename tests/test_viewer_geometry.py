@@ -10,13 +10,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+
+from odoviz_server.errors import ConfError
+from odoviz_server.model.parser_base import Offsets
+from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 from odoviz_server.parsers.kitti import KittiParser
 from odoviz_server.parsers.nvm import NvmParser
 from odoviz_server.parsers.robotcar_ins import RobotCarInsParser
-
-from odoviz_server.errors import ConfError
-from odoviz_server.parser import Offsets
-from odoviz_server.trajectory import Trajectory, TrajectoryMeta
 from odoviz_server.viewer.geometry import (
     VIRIDIS_ANCHORS,
     ViewOffsets,
@@ -48,7 +48,7 @@ def trajectory(xyz: np.ndarray, valid: np.ndarray | None = None, t0: float = 100
 
 # -- offsets -------------------------------------------------------------------------------------
 def test_swap_y_z_then_invert_y() -> None:
-    # The original tool's RobotCar offsets (METHODS.md §5), applied by hand: (1, 2, 3) -> (1, 3, 2) -> (1, -3, 2).
+    # The original RobotCar offsets (docs/methods.md §5) by hand: (1, 2, 3) -> (1, 3, 2) -> (1, -3, 2).
     o = ViewOffsets.from_parser(Offsets(invert_position=(False, True, False), swap_position=("y", "z")))
     assert o.swap_position == (1, 2) and o.invert_position == (False, True, False)
     np.testing.assert_array_equal(apply_offsets(P, o), [[1.0, -3.0, 2.0]])

@@ -15,9 +15,9 @@ import pytest
 import viser
 
 from odoviz_server.demo import generate
-from odoviz_server.memo import Memo
+from odoviz_server.model.memo import Memo
+from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.registry import build_registry
-from odoviz_server.store import TrajectoryStore
 from odoviz_server.viewer.geometry import ViewOffsets, apply_offsets
 from odoviz_server.viewer.layers import TrajectoryLayer
 from odoviz_server.viewer.offsets_panel import SWAPS, swap_label
@@ -129,7 +129,7 @@ def test_reset_restores_the_parser_defaults(session: Session) -> None:
     session.offsets_panel.swap_rotation.value = "x↔z"  # -90° about x becomes +90° about z
     assert layer.offsets.swap_rotation == (0, 2) and layer.offsets.invert_rotation == (False, False, True)
     assert not np.allclose(layer.positions, before)
-    session.reset_offsets()
+    session.offsets_panel.reset_offsets()
     assert layer.offsets == layer.default_offsets
     np.testing.assert_allclose(layer.positions, before)
     assert session.offsets_panel.swap_rotation.value == "none"

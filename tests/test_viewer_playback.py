@@ -198,15 +198,15 @@ def test_play_pins_advances_follows_and_stops_on_close(live_session: Callable[[]
     assert layer is not None
     session.animate.delay.value = 10.0
     start = session.client.camera.position.copy()
-    session.toggle_play()
-    assert session.pinned and session.player.playing and session.animate.button.label == "Pause"
+    session.animate.toggle_play()
+    assert session.pinned and session.animate.player.playing and session.animate.button.label == "Pause"
     wait(lambda: layer.selected is not None and layer.selected >= int(layer.sampled[3]))
     wait(lambda: not np.allclose(session.client.camera.position, start))
-    session.toggle_play()
-    wait(lambda: not session.player.playing)
+    session.animate.toggle_play()
+    wait(lambda: not session.animate.player.playing)
     assert session.animate.button.label == "Play"
-    session.toggle_play()
-    thread = session.player._thread
+    session.animate.toggle_play()
+    thread = session.animate.player._thread
     session.close()
     assert thread is not None and not thread.is_alive()
-    assert not session.watcher.thread.is_alive()
+    assert not session.state_panel.watcher.thread.is_alive()

@@ -14,12 +14,12 @@ import pytest
 import test_viewer_offsets_panel as stand_in
 from tile_server import serve_tiles
 
-from odoviz_server.memo import Memo
+from odoviz_server.model.memo import Memo
+from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.registry import build_registry
-from odoviz_server.store import TrajectoryStore
-from odoviz_server.tiles import TileSource
 from odoviz_server.viewer.panels import MODES
 from odoviz_server.viewer.session import Session, ViewerContext
+from odoviz_server.viewer.tiles import TileSource
 
 #: Every real trajectory file there is, with the parser auto-detection must pick.
 SAMPLES = {

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import test_viewer_offsets_panel as stand_in
 
-from odoviz_server.rotations import wxyz_to_matrix
+from odoviz_server.model.rotations import wxyz_to_matrix
 from odoviz_server.viewer.geometry import ViewOffsets, apply_offsets, viridis_colors
 from odoviz_server.viewer.layers import cloud_depths, frustum_window, frustum_wxyzs
 from odoviz_server.viewer.scene_panel import MAX_WINDOW, grid_cell, scene_extent, top_camera
@@ -24,10 +24,10 @@ def test_top_and_oblique_views(session: Session) -> None:
     camera = session.client.camera
     oblique = np.array(camera.position) - np.array(camera.look_at)
     assert oblique[1] < 0 < oblique[2]  # from the south, above
-    session.preset_view("top")
+    session.scene_panel.preset_view("top")
     top = np.array(camera.position) - np.array(camera.look_at)
     assert top[2] > 0 and abs(top[0]) < 1e-9 and abs(top[1]) < 1e-2 * top[2]  # straight down
-    session.preset_view("oblique")
+    session.scene_panel.preset_view("oblique")
     np.testing.assert_allclose(np.array(camera.position) - np.array(camera.look_at), oblique)
 
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from odoviz_server.demo import generate
+from odoviz_server.model.trajectory_store import LoadedTrajectory, TrajectoryStore
 from odoviz_server.registry import build_registry
-from odoviz_server.store import LoadedTrajectory, TrajectoryStore
 from odoviz_server.viewer.geometry import apply_offsets
 from odoviz_server.viewer.layers import sizes_for, view_offsets
 from odoviz_server.viewer.selection import NONE, details_markdown, pose_details

@@ -11,6 +11,7 @@ import pytest
 import test_viewer_playback as playback
 
 from odoviz_server.errors import ConfError
+from odoviz_server.model.thresholds import threshold_from_json, threshold_to_json
 from odoviz_server.viewer.geometry import ViewOffsets
 from odoviz_server.viewer.session import Session
 from odoviz_server.viewer.state import (
@@ -23,8 +24,6 @@ from odoviz_server.viewer.state import (
     SelectionState,
     ViewerState,
     camera_view,
-    deg_from_json,
-    deg_to_json,
 )
 
 INS, KITTI, wait = playback.INS, playback.KITTI, playback.wait
@@ -63,8 +62,8 @@ def test_bad_states_are_refused(change: dict[str, object]) -> None:
 
 
 def test_infinity_and_camera_rounding() -> None:
-    assert deg_to_json(math.inf) is None and deg_from_json(None) == math.inf
-    assert deg_from_json(deg_to_json(15.0)) == 15.0
+    assert threshold_to_json(math.inf) is None and threshold_from_json(None) == math.inf
+    assert threshold_from_json(threshold_to_json(15.0)) == 15.0
     view = camera_view((1.00001, -0.0000001, 2.5), (0, 0, 0))
     assert view.position == (1.0, 0.0, 2.5)
 
@@ -118,11 +117,11 @@ def test_restore_reports_files_that_no_longer_load(live_session: Callable[[], Se
 def test_save_marks_saved_then_a_change_shows(live_session: Callable[[], Session]) -> None:
     session = live_session()
     session.load(KITTI)
-    session.save()
+    session.state_panel.save()
     wait(lambda: session.state_panel.indicator.content == SAVED)
     session.set_view("index", 1.0)
     wait(lambda: session.state_panel.indicator.content == CHANGED)
-    session.import_state(b"{}")  # a valid, empty state: nothing loaded
+    session.state_panel.import_state(b"{}")  # a valid, empty state: nothing loaded
     assert not session.layers and "Imported 0" in session.state_panel.message.content
-    session.import_state(b"nonsense")
+    session.state_panel.import_state(b"nonsense")
     assert "Could not import" in session.state_panel.message.content

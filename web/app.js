@@ -1,5 +1,5 @@
 // Minimal data-root browser: lists folders through /api/files, loads a file through
-// /api/trajectories and shows its summary. No build step; plain ES module.
+// /api/trajectories and shows its summary; links the plugins' pages. No build step; plain ES module.
 
 const listing = document.querySelector("#listing tbody");
 const crumbs = document.querySelector("#crumbs");
@@ -77,10 +77,24 @@ function fail(error) {
   status.textContent = error.message;
 }
 
+// Each plugin that ships a page (registry.add_static(folder, page=...)) gets a link, built-in or
+// not: e.g. "retrieval review" -> /plugins/retrieval_review/review.html.
+async function linkPluginPages() {
+  const pages = document.querySelector("#plugin-pages");
+  for (const plugin of await getJSON("/api/plugins")) {
+    if (!plugin.page) continue;
+    const link = document.createElement("a");
+    link.href = plugin.page;
+    link.textContent = plugin.name.replaceAll("_", " ");
+    pages.append(" · ", link);
+  }
+}
+
 async function start() {
   for (const parser of await getJSON("/api/parsers")) {
     parserSelect.add(new Option(`${parser.name} (${parser.dataset})`, parser.name));
   }
+  linkPluginPages().catch(fail);
   await showFolder("");
 }
 

@@ -11,10 +11,10 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from odoviz_server.memo import Memo
+from odoviz_server.model.memo import Memo
+from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.registry import Registry
 from odoviz_server.settings import Settings
-from odoviz_server.store import TrajectoryStore
 
 
 def get_settings(request: Request) -> Settings:

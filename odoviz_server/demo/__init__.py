@@ -1,7 +1,7 @@
 """The embedded demo data root: a procedural world written in the datasets' native formats.
 
 ``generate(dest)`` builds it (atomically, skipping the work when a complete demo of this version is
-already there); ``default_demo_dir()`` is where ``odoviz serve`` keeps it. Importing this package is
+already there); ``default_demo_dir(settings)`` is where ``odoviz serve`` keeps it. Importing this package is
 cheap: the generator's modules load on first use.
 """
 
@@ -11,6 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from odoviz_server.demo.scenes import DEMO_VERSION
+from odoviz_server.settings import Settings
 
 __all__ = ["DEMO_VERSION", "default_demo_dir", "generate"]
 
@@ -23,9 +24,6 @@ def generate(dest: Path, progress: Callable[[float, str], None] | None = None, *
     return _generate(dest, progress, images=images, workers=workers)
 
 
-def default_demo_dir(state_dir: Path | None = None) -> Path:
-    """Where the demo lives by default: ``state_dir``, else ``$ODOVIZ_STATE_DIR``, else
-    ``~/.cache/odoviz-server``; then ``demo-<version>``."""
-    from odoviz_server.demo.build import default_demo_dir as _default_demo_dir
-
-    return _default_demo_dir(state_dir)
+def default_demo_dir(settings: Settings) -> Path:
+    """Where the demo lives by default: ``<settings.state_dir>/demo-<version>``."""
+    return settings.state_dir / f"demo-{DEMO_VERSION}"

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from odoviz_server.demo import datasets, pool, retrieval, robotcar, scenes
+from odoviz_server.demo import datasets, pool, retrieval_example, robotcar, scenes
 from odoviz_server.demo.datasets import ImageBatch
 from odoviz_server.demo.world import World
 from odoviz_server.errors import PathError
@@ -25,14 +25,6 @@ from odoviz_server.errors import PathError
 MARKER = "demo.json"
 GENERATOR = "odoviz_server.demo"
 Progress = Callable[[float, str], None]
-
-
-def default_demo_dir(state_dir: Path | None = None) -> Path:
-    """``<state dir>/demo-<version>``; the state dir is ``state_dir`` when given, else
-    ``$ODOVIZ_STATE_DIR``, else ``~/.cache/odoviz-server``."""
-    base = state_dir if state_dir is not None else os.environ.get("ODOVIZ_STATE_DIR")
-    state = Path(base).expanduser() if base else Path.home() / ".cache" / "odoviz-server"
-    return state / f"demo-{scenes.DEMO_VERSION}"
 
 
 def read_marker(dest: Path) -> dict[str, Any] | None:
@@ -160,7 +152,7 @@ def write_text_files(root: Path, report: Progress | None = None
         made = part(root, scene, rngs[k], seed=100 + k)
         batches.extend(made)
         contents[name] = {"images": sum(len(b.paths) for b in made)}
-    contents[retrieval.FOLDER] = retrieval.write_retrieval(root, runs, rngs[10])
+    contents[retrieval_example.FOLDER] = retrieval_example.write_retrieval(root, runs, rngs[10])
     (root / "README.txt").write_text(README, encoding="utf-8")
     return worlds, batches, contents
 
@@ -194,7 +186,7 @@ cmu_seasons/slice2/model.nvm, cmu_seasons/slice2/images/   an NVM_V3 model: two 
     +-45 degrees every 3 m and the landmarks they see as a coloured point cloud.
 retrieval/data.json, retrieval/distances_<epoch>.npz   a top-k review example in OdoViz's format:
     8 places on the RobotCar route seen by all three traversals, 40 batch slots, 3 "epochs" of
-    synthetic embeddings that separate the places better as they go (open /static/review.html).
+    synthetic embeddings that separate the places better as they go (open /plugins/retrieval_review/review.html).
 
 demo.json records the generator version and seed; delete this folder to regenerate it.
 """

@@ -16,7 +16,7 @@ from odoviz_server.demo.motion import make_drive, sample_drive
 from odoviz_server.demo.render import FACES, Camera, Condition, Renderer, lit_face_colours, view_axes
 from odoviz_server.demo.scenes import Scene
 from odoviz_server.demo.world import World
-from odoviz_server.rotations import matrix_to_wxyz
+from odoviz_server.model.rotations import matrix_to_wxyz
 
 
 @dataclass(frozen=True)

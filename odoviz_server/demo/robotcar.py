@@ -18,8 +18,8 @@ import numpy as np
 from odoviz_server.demo import scenes, writers
 from odoviz_server.demo.motion import Drive, Poses, Stop, make_drive, sample_drive, smooth_noise
 from odoviz_server.demo.scenes import Scene, Traversal
-from odoviz_server.geo import enu_to_lla, lla_to_utm
-from odoviz_server.rotations import euler_zyx_to_matrix
+from odoviz_server.model.geo import enu_to_lla, lla_to_utm
+from odoviz_server.model.rotations import euler_zyx_to_matrix
 
 START_WAIT_S = 3.0  # the INS aligns while the car waits at the start
 END_WAIT_S = 2.0

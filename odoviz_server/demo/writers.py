@@ -1,4 +1,4 @@
-"""Writers of the datasets' native text formats (see docs/DATASETS.md), byte for byte as the real files.
+"""Writers of the datasets' native text formats (see docs/datasets.md), byte for byte as the real files.
 
 All writers take columnar arrays and write the whole file at once; numbers are formatted with
 fixed ``%`` formats so the bytes are the same on every run and platform.

@@ -1,2 +1,3 @@
 """HTMap results core: byte-exact readers and writers of HTMap's output files, ground-truth loops,
-HTMap's precision/recall protocol and location statistics, and the viewer overlay (HTMAP.md §2, §4)."""
+HTMap's precision/recall protocol and location statistics, and the viewer overlay
+(docs/htmap_reference.md §2, §4)."""

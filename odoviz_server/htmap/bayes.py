@@ -1,4 +1,4 @@
-"""HTMap's discrete Bayes filter over past images (HTMAP.md §1.7), O(n) per step, vectorised.
+"""HTMap's discrete Bayes filter over past images (docs/htmap_reference.md §1.7), O(n) per step, vectorised.
 
 Element j of the filter is image j (images enter in order, ``disc_recent`` behind the query).
 Two prediction modes:

@@ -1,4 +1,4 @@
-"""A location's index of binary local descriptors with TF-IDF image scores (HTMAP.md §1.5).
+"""A location's index of binary local descriptors with TF-IDF image scores (docs/htmap_reference.md §1.5).
 
 Replaces the reference's OBIndex (FLANN hierarchical clustering, approximate) by exact Hamming kNN
 (k = 2), so it finds slightly different, usually more, matches than the C++ run. Words are 32-byte

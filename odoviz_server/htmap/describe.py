@@ -1,14 +1,15 @@
-"""Describing an image sequence for HTMap: global descriptor + local features per image (HTMAP.md §1.1 step 1).
+"""Describing an image sequence for HTMap: global descriptor + local features per image
+(docs/htmap_reference.md §1.1 step 1).
 
 Each image becomes an :class:`~odoviz_server.htmap.records.ImageRecord` with its global descriptor,
 its FAST + ORB local features (unless turned off) and the three timings of HTMap's dtimes file, in its
 order: (t_global_desc, t_detect, t_local_desc), seconds.
 
 Images are read as the reference reads them, ``cv2.imread`` in BGR. A raw single-channel Bayer image
-(RobotCar) is demosaiced first when its pattern is given (``odoviz_server.images.load_image``), else it is
+(RobotCar) is demosaiced first when its pattern is given (``odoviz_server.model.pose_images.load_image``), else it is
 read as grey. Work is spread over worker processes in chunks, with at most two chunks per worker in
 flight; records come back **in image order** (the reference writes dtimes rows in thread-completion
-order, HTMAP.md §1.9 B5; image order makes the output reproducible). A progress callback sees
+order, docs/htmap_reference.md §1.9 B5; image order makes the output reproducible). A progress callback sees
 (done, total) after each record and a cancel check stops the run early.
 """
 
@@ -30,7 +31,7 @@ from odoviz_server.errors import ConfError, NotFoundError, ParseError
 from odoviz_server.htmap.global_descriptors import GlobalDescriptor
 from odoviz_server.htmap.local_features import LocalFeatureConf, local_features
 from odoviz_server.htmap.records import ImageRecord
-from odoviz_server.images import load_image
+from odoviz_server.model.pose_images import load_image
 
 Progress = Callable[[int, int], None]
 Cancel = Callable[[], bool]

@@ -1,5 +1,5 @@
-"""HTMap's evaluation protocol (HTMAP.md §4.2, after ``matlab/PR.m`` and ``PR_curve.m``) and the
-location statistics of a run (§4.3, METHODS.md §8).
+"""HTMap's evaluation protocol (docs/htmap_reference.md §4.2, after ``matlab/PR.m``, ``PR_curve.m``) and
+the location statistics of a run (docs/htmap_reference.md §4.3, docs/methods.md §8).
 
 Per image i with a detection, c = its **first** loop (HTMap never writes more than one): a TP if the
 GT row i holds some j in the window [c − m, c + m + 1] (asymmetric, as HTMap's code has it; clipped to
@@ -8,11 +8,11 @@ row is empty, else FN. P = TP / (TP + FP), R = TP / (TP + FN), NaN when the deno
 in the JSON-ready dicts). m (``margin``) defaults to 10, HTMap's ``gt_neigh``; the thesis uses 50 on St Lucia.
 
 Continuity = share of locations holding fewer than ``t_ci`` images; **lower is better** (fewer
-fragments). Neither HTMAP.md nor METHODS.md gives the thesis's t_ci, so the default
+fragments). The thesis's t_ci is not recorded (docs/methods.md §8 defines continuity only), so the default
 :data:`DEFAULT_T_CI` = 5 is this project's choice (a location of fewer than 5 images is a sliver of
-road at any of the sampling distances METHODS.md §2 lists); pass the thesis value when known.
+road at any of the sampling distances docs/methods.md §2 lists); pass the thesis value when known.
 
-FPLC and distinctiveness (HTMAP.md §4.3, **definitions to confirm against the thesis**): for query i,
+FPLC and distinctiveness (docs/htmap_reference.md §4.3, **to confirm against the thesis**): for query i,
 a false-positive location candidate is an LLC candidate location (s_l > t_llc, from the mapper's
 trace) none of whose members (images m < i with ``img2loc[m] == l``) lies within ``margin`` of a GT
 match j of i (|m − j| ≤ margin). The active location, which the mapper always searches, is left out
@@ -236,7 +236,7 @@ class FPLC:
 
 def fplc(traces: Sequence[Mapping[str, Any]], img2loc: np.ndarray, gt: Loops, margin: int = DEFAULT_MARGIN,
          include_active: bool = False) -> FPLC:
-    """False-positive location candidates per query (HTMAP.md §4.3), from the mapper's trace.
+    """False-positive location candidates per query (docs/htmap_reference.md §4.3), from the mapper's trace.
 
     Args:
         traces: one dict per image in image order with the trace keys ``filter_size``, ``active``,

@@ -1,9 +1,10 @@
-"""Global image descriptors behind one interface, for the HTMap mapper (HTMAP.md §1.6, §1.9 B1/B8, §3).
+"""Global image descriptors behind one interface, for the HTMap mapper
+(docs/htmap_reference.md §1.6, §1.9 B1/B8, §3).
 
 A global descriptor has a ``name``, a dimension ``dim``, a ``metric`` ('chi2' or 'l2'), a
 ``describe(image, name, index)`` giving one (dim,) float64 vector, and the distances the mapper needs:
 ``distance(a, b)`` for one pair and the vectorised ``distances(A, b)`` of one image against every
-location descriptor (the LLC step, HTMAP.md §1.6). Back ends, by registry name:
+location descriptor (the LLC step, docs/htmap_reference.md §1.6). Back ends, by registry name:
 
 * ``phog``: PHOG computed from the pixels (:mod:`odoviz_server.htmap.phog`), chi-square distance.
 * ``precomputed``: vectors read from a file (learned descriptors such as NetVLAD or DIPVAE, or PHOG
@@ -22,10 +23,11 @@ from typing import Any
 
 import numpy as np
 
-from odoviz_server.descriptors import load_descriptors
 from odoviz_server.errors import ConfError, NotFoundError, ParseError
 from odoviz_server.htmap.phog import LEVELS, NBINS, phog, phog_dim
-from odoviz_server.npyfiles import open_npy, read_member
+from odoviz_server.io.confined import ConfinedFiles
+from odoviz_server.io.npyfiles import read_member
+from odoviz_server.review.descriptors import load_descriptors
 
 METRICS = ("chi2", "l2")
 
@@ -37,7 +39,7 @@ def chi2_distances(A: np.ndarray, b: np.ndarray, nan_compat: bool = False) -> np
     Args:
         A: (L, D) float array. b: (D,) float array.
         nan_compat: False (default): bins where A_ld + b_d = 0 are skipped (the B1 guard); True: such
-            a bin makes the whole distance NaN, as the reference C++ computes it (HTMAP.md §1.9 B1).
+            a bin makes the whole distance NaN, as the reference C++ does (docs/htmap_reference.md §1.9 B1).
 
     Returns:
         (L,) float64.
@@ -110,7 +112,7 @@ class GlobalDescriptor(ABC):
 
 
 class PHOGDescriptor(GlobalDescriptor):
-    """PHOG from the pixels (HTMAP.md §3.1): ``nbins`` orientation bins, ``levels`` pyramid levels,
+    """PHOG from the pixels (docs/htmap_reference.md §3.1): ``nbins`` orientation bins, ``levels`` levels,
     chi-square distance with the B1 guard (``nan_compat`` to get the reference's NaN instead)."""
 
     name = "phog"
@@ -133,12 +135,12 @@ class PHOGDescriptor(GlobalDescriptor):
 
 
 class PrecomputedDescriptor(GlobalDescriptor):
-    """Descriptors read from a file and looked up per image (learned descriptors, HTMAP.md §3.2).
+    """Descriptors read from a file and looked up per image (learned ones, docs/htmap_reference.md §3.2).
 
     Accepted files:
 
     * ``.npy`` (N, D) float, or ``.npz`` with an (N, D) array (``key``, default ``descriptors`` or the
-      only array) and optional (N,) ``paths_key`` strings, as :func:`odoviz_server.descriptors.load_descriptors`
+      only array) and optional (N,) ``paths_key`` strings, as :func:`odoviz_server.review.descriptors.load_descriptors`
       reads them; without names, images are looked up by their 0-based ``index``;
     * ``.npz`` with one (D,) float array per image, named by the image (as DIPVAE's ``infer.py`` writes
       ``{basename-without-extension: latent}``).
@@ -228,15 +230,19 @@ def _suffixes(name: str) -> list[str]:
 
 
 def _read_vectors(path: Path, key: str | None, paths_key: str) -> tuple[np.ndarray, tuple[str, ...] | None]:
-    """(N, D) float vectors and their N names (None when the file has none)."""
-    z = open_npy(path)
+    """(N, D) float vectors and their N names (None when the file has none).
+
+    The file was resolved in the data root when the job was submitted (a real path); it is read
+    confined to its own folder, so a symlink swapped in since is refused (PathError), not followed."""
+    files = ConfinedFiles(path.parent, label=f"the folder {path.parent.name}/")
+    z = files.load_npy(path)
     if isinstance(z, np.lib.npyio.NpzFile):
         with z:
             names = list(z.files)
             per_image = key is None and len(names) > 1 and not {"descriptors", paths_key} & set(names)
             if per_image:
                 return _stack_members(path, z, names)
-    found = load_descriptors(path, key, paths_key)
+    found = load_descriptors(path, key, paths_key, files=files)
     return found.descriptors, found.paths
 
 

@@ -1,5 +1,5 @@
-"""Ground-truth loops (HTMAP.md §4.1): ``loops_*.csv`` (saravanabalagi/htmap_gt_loops) and HTMap's
-``groundtruth_*.mat``, both read into :class:`~odoviz_server.htmap.results.Loops`, whose rows hold the
+"""Ground-truth loops (docs/htmap_reference.md §4.1): ``loops_*.csv`` (saravanabalagi/htmap_gt_loops) and
+HTMap's ``groundtruth_*.mat``, both read into :class:`~odoviz_server.htmap.results.Loops`, whose rows hold the
 sorted GT matches j < i of each image i.
 
 CSV: ``#`` comment lines (a bare ``# `` included), the header ``img,index,loops``, then one row per
@@ -26,7 +26,7 @@ import numpy as np
 
 from odoviz_server.errors import ParseError
 from odoviz_server.htmap.loops import Loops
-from odoviz_server.textio import read_text
+from odoviz_server.io.confined import UNCONFINED, ConfinedFiles
 
 HEADER = ("img", "index", "loops")
 _MI_INT8, _MI_UINT8, _MI_INT32, _MI_UINT32, _MI_MATRIX, _MI_COMPRESSED = 1, 2, 5, 6, 14, 15
@@ -37,7 +37,7 @@ class _Fallback(Exception):
     """The streaming MAT reader met a layout it leaves to scipy."""
 
 
-def read_gt_csv(path: Path) -> Loops:
+def read_gt_csv(path: Path, files: ConfinedFiles = UNCONFINED) -> Loops:
     """A ``loops_*.csv`` file → per image the sorted GT matches.
 
     Raises:
@@ -47,7 +47,7 @@ def read_gt_csv(path: Path) -> Loops:
     path = Path(path)
     rows: list[np.ndarray] = []
     header_seen = False
-    for number, raw in enumerate(read_text(path).splitlines(), start=1):
+    for number, raw in enumerate(files.read_text(path).splitlines(), start=1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
@@ -100,7 +100,7 @@ def _parse_spec(path: Path, spec: str, i: int, number: int) -> np.ndarray:
     return out if len(parts) == 1 else np.unique(out)
 
 
-def read_gt_mat(path: Path, variable: str = "truth") -> Loops:
+def read_gt_mat(path: Path, variable: str = "truth", files: ConfinedFiles = UNCONFINED) -> Loops:
     """An HTMap ``groundtruth_*.mat`` → per image the sorted GT matches (any non-zero entry is a match).
 
     Raises:
@@ -109,24 +109,26 @@ def read_gt_mat(path: Path, variable: str = "truth") -> Loops:
     """
     path = Path(path)
     try:
-        with open(path, "rb") as f:
+        with files.open_bytes(path) as f:
             found = _stream_mat(path, f, variable)
     except _Fallback:
-        found = _scipy_mat(path, variable)
+        with files.open_bytes(path) as f:
+            found = _scipy_mat(path, f, variable)
     except (zlib.error, struct.error, EOFError) as e:
         raise ParseError(path, f"corrupt MAT file ({e})") from None
     n, rows, cols = found
     return _to_loops(path, n, rows, cols)
 
 
-def read_ground_truth(path: Path) -> Loops:
+def read_ground_truth(path: Path, files: ConfinedFiles = UNCONFINED) -> Loops:
     """``.csv`` → :func:`read_gt_csv`, ``.mat`` → :func:`read_gt_mat`."""
-    readers: dict[str, Callable[[Path], Loops]] = {".csv": read_gt_csv, ".mat": read_gt_mat}
+    readers: dict[str, Callable[[Path, ConfinedFiles], Loops]] = {
+        ".csv": read_gt_csv, ".mat": lambda p, f: read_gt_mat(p, files=f)}
     path = Path(path)
     reader = readers.get(path.suffix.lower())
     if reader is None:
         raise ParseError(path, "ground truth must be a loops_*.csv or a groundtruth_*.mat file")
-    return reader(path)
+    return reader(path, files)
 
 
 def _to_loops(path: Path, n: int, rows: np.ndarray, cols: np.ndarray) -> Loops:
@@ -141,12 +143,12 @@ def _to_loops(path: Path, n: int, rows: np.ndarray, cols: np.ndarray) -> Loops:
     return Loops(np.concatenate([[0], np.cumsum(counts)]), cols[order])
 
 
-def _scipy_mat(path: Path, variable: str) -> tuple[int, np.ndarray, np.ndarray]:
+def _scipy_mat(path: Path, f: BinaryIO, variable: str) -> tuple[int, np.ndarray, np.ndarray]:
     import scipy.io
     import scipy.sparse
 
     try:
-        m = scipy.io.loadmat(path, variable_names=[variable])[variable]
+        m = scipy.io.loadmat(f, variable_names=[variable])[variable]
     except KeyError:
         raise ParseError(path, f"no variable {variable!r}", field=variable) from None
     except (ValueError, TypeError, NotImplementedError, OSError) as e:

@@ -1,4 +1,5 @@
-"""Local features for HTMap: FAST keypoints, the best few kept, 32-byte binary descriptors (HTMAP.md §1.3).
+"""Local features for HTMap: FAST keypoints, the best few kept, 32-byte binary descriptors
+(docs/htmap_reference.md §1.3).
 
 * **Detection**: OpenCV FAST, threshold 10, non-max suppression, on the grey image (the reference runs it
   on the BGR image and OpenCV converts to grey inside, which gives the same keypoints).

@@ -1,5 +1,5 @@
-"""One HTMap location (HTMAP.md §1.5): its member images, its global descriptor as a running mean,
-and (with local features) its binary index.
+"""One HTMap location (docs/htmap_reference.md §1.5): its member images, its global descriptor as a
+running mean, and (with local features) its binary index.
 
 The reference recomputes the column mean of its descriptor stack; a running sum gives the same value up
 to rounding in O(D) per image. An image that makes the location hold ``loc_max_images`` or more members

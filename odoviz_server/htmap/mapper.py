@@ -1,4 +1,4 @@
-"""The HTMap mapper (HTMAP.md §1.4–§1.7): one streaming pass over described images, never N×N.
+"""The HTMap mapper (docs/htmap_reference.md §1.4–§1.7): one streaming pass over the images, never N×N.
 
 Per image k ≥ 1 (§1.4): the filter gains image k − disc_recent; if it is not empty: predict, the
 likelihood (LLC over the location descriptors, ILC over the selected locations' members), update, and,

@@ -1,7 +1,7 @@
 """The HTMap overlay of a (sampled) trajectory: poses coloured by location, loops as segments.
 
-HTMap runs on the *sampled* frames in sampling order (HTMAP.md §2), so image i of a result is sampled
-pose i. Colours come from a fixed qualitative palette of :data:`PALETTE` (10 hues between 40° and
+HTMap runs on the *sampled* frames in sampling order (docs/htmap_reference.md §2), so image i of a result is
+sampled pose i. Colours come from a fixed qualitative palette of :data:`PALETTE` (10 hues between 40° and
 320°, leaving red to the loop segments, :data:`LOOP_RGB`), ordered so that neighbouring palette entries
 lie at least 93° apart in hue, with alternating brightness. Location l prefers entry ``l mod 10``; a
 greedy colouring in id order then moves a location off its preferred entry when a neighbour already

@@ -1,4 +1,4 @@
-"""HTMap mapper parameters (HTMAP.md §1.2) as one frozen, validated dataclass, with the two presets.
+"""HTMap mapper parameters (docs/htmap_reference.md §1.2) as one frozen, validated dataclass; two presets.
 
 Field names are this project's short names; :func:`HTMapParams.from_dict` also accepts the reference's
 ROS names (``locLC_thresh``, ``imageLC_min_inliers``, ...), so a launch file's values can be pasted in.

@@ -1,4 +1,5 @@
-"""PHOG: the pyramid histogram of oriented gradients as HTMap's reference computes it (HTMAP.md §3.1).
+"""PHOG: the pyramid histogram of oriented gradients as HTMap's reference computes it
+(docs/htmap_reference.md §3.1).
 
 Per pixel on an edge (Canny of the 3×3-blurred grey image, thresholds 0.66 and 1.33 × the mean grey
 value), the L1 gradient magnitude |gx| + |gy| of the *unblurred* grey image (3×3 Sobel, float32,

@@ -1,7 +1,7 @@
 """HTMap end to end, as a job runs it: describe once, map once per sweep value, write, evaluate.
 
-:func:`run_htmap` (HTMAP.md §1.1) describes every image once (the global descriptor, plus FAST + ORB
-local features when verification or the TF-IDF likelihood needs them) in bounded worker processes,
+:func:`run_htmap` (docs/htmap_reference.md §1.1) describes every image once (the global descriptor, plus
+FAST + ORB local features when verification or the TF-IDF likelihood needs them) in bounded worker processes,
 maps the records once per sweep value (t_inliers, or t_loop when verification is off), writes each
 run's files with :meth:`MappingResult.write` (byte-compatible with the reference, plus the trace), and
 evaluates every run: location statistics, and against a ground truth HTMap's precision/recall, recall
@@ -32,7 +32,6 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from odoviz_server.atomic import write_atomic
 from odoviz_server.errors import ConfError, ParseError
 from odoviz_server.htmap.describe import DescribeConf, iter_describe
 from odoviz_server.htmap.evaluate import evaluate_loops, fplc, location_stats, recall_at_100_precision
@@ -44,6 +43,8 @@ from odoviz_server.htmap.mapper import STAGES, MappingCancelled, MappingResult, 
 from odoviz_server.htmap.params import HTMapParams
 from odoviz_server.htmap.records import ImageRecord
 from odoviz_server.htmap.verify import knn2_hamming, verify_records
+from odoviz_server.io.atomic import write_atomic
+from odoviz_server.io.confined import ConfinedFiles
 
 SWEEP_PARAMS = ("t_inliers", "t_loop")
 SUMMARY_FILE = "summary.json"
@@ -169,7 +170,7 @@ def run_htmap(images: Sequence[str | Path], *, names: Sequence[str] | None = Non
         workdir: where the files go (created; flat for a t_inliers sweep, one ``t_loop_<v>`` folder per
             run for a t_loop sweep).
         ground_truth: a ``loops_*.csv`` or ``groundtruth_*.mat`` over the same N images.
-        margin, t_ci: evaluation margin (HTMAP.md §4.2) and continuity threshold.
+        margin, t_ci: evaluation margin (docs/htmap_reference.md §4.2) and continuity threshold.
         workers: describing processes. progress: ``(fraction, message)``. cancelled: polled between images.
         log: receives one line per step. sweep_param: ``t_inliers`` or ``t_loop`` (verification off only).
         loops_format: ``sparse`` or ``dense`` (a processed file is always written too).
@@ -256,7 +257,9 @@ def _descriptor(spec: Mapping[str, Any]) -> GlobalDescriptor:
 def _ground_truth(path: Path | None, n: int) -> Loops | None:
     if path is None:
         return None
-    gt = read_ground_truth(Path(path))
+    # Resolved in the data root at submission; read confined to its folder so that a symlink
+    # swapped in since then is refused, not followed (docs/parsers.md, "Opening files").
+    gt = read_ground_truth(Path(path), ConfinedFiles(Path(path).parent, label="its folder"))
     if gt.n_images != n:
         raise ParseError(path, f"the ground truth covers {gt.n_images} images but HTMap runs on {n}")
     return gt

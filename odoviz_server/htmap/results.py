@@ -1,4 +1,4 @@
-"""HTMap's result files (HTMAP.md §2): readers and byte-exact writers, without ever building N×N.
+"""HTMap's result files (docs/htmap_reference.md §2): readers and byte-exact writers, never building N×N.
 
 Files are ``htmap_<kind>_<inliers>.txt``. Lines end in ``\\n``; a missing newline after the last line
 is accepted (editors strip it) and a ``\\r`` before ``\\n`` is dropped, but writers always write ``\\n``.
@@ -14,7 +14,8 @@ Image 0 can never close a loop (loops point back, j < i), so in the sparse and p
 first line is always empty, while a dense line never is: **a non-empty first line means dense**.
 The other two differ by the trailing tab; a file of empty lines only (no loop at all) reads the same
 either way and takes its form from its name. Every token is parsed as an integer (never with
-numpy's ``astype(bool)``, which flags ``'0'`` as True on NumPy ≥ 2, see HTMAP.md §2 "converter trap").
+numpy's ``astype(bool)``, which flags ``'0'`` as True on NumPy ≥ 2: the "converter trap" of
+docs/htmap_reference.md §2).
 """
 
 from __future__ import annotations
@@ -27,9 +28,10 @@ from typing import BinaryIO, NoReturn
 
 import numpy as np
 
-from odoviz_server.atomic import atomic_file
 from odoviz_server.errors import ConfError, NotFoundError, ParseError
 from odoviz_server.htmap.loops import Loops
+from odoviz_server.io.atomic import atomic_file
+from odoviz_server.io.confined import UNCONFINED, ConfinedFiles
 
 KINDS = ("img2loc", "loops", "loops_processed", "lc", "dtimes", "prior", "likelihood", "posterior")
 FILE_RE = re.compile(r"^htmap_(img2loc|loops_processed|loops|lc|dtimes|prior|likelihood|posterior)_(\d+)\.txt$")
@@ -64,7 +66,7 @@ def _check_count(path: Path, lines: int, expected: int | None) -> None:
         raise ParseError(path, f"{lines} lines (one per image), but the trajectory has {expected} sampled poses")
 
 
-def read_img2loc(path: Path, expected_images: int | None = None) -> np.ndarray:
+def read_img2loc(path: Path, expected_images: int | None = None, files: ConfinedFiles = UNCONFINED) -> np.ndarray:
     """``htmap_img2loc_N.txt`` (``i\\tloc`` per line, i = 0, 1, … in order) → (N,) int32 location ids.
 
     Raises:
@@ -73,7 +75,7 @@ def read_img2loc(path: Path, expected_images: int | None = None) -> np.ndarray:
     """
     path = Path(path)
     locs: list[int] = []
-    with open(path, "rb") as f:
+    with files.open_bytes(path) as f:
         for number, line in _lines(f):
             parts = line.split(b"\t")
             if len(parts) != 2:
@@ -89,7 +91,8 @@ def read_img2loc(path: Path, expected_images: int | None = None) -> np.ndarray:
     return np.array(locs, np.int32)
 
 
-def read_loops(path: Path, expected_images: int | None = None) -> tuple[Loops, str]:
+def read_loops(path: Path, expected_images: int | None = None,
+               files: ConfinedFiles = UNCONFINED) -> tuple[Loops, str]:
     """Any ``htmap_loops_*`` file → (loops, form), form ∈ {'dense', 'sparse', 'processed'}.
 
     The form is detected from the content (module docstring). A dense file is streamed in chunks of
@@ -101,7 +104,7 @@ def read_loops(path: Path, expected_images: int | None = None) -> tuple[Loops, s
         line count other than ``expected_images`` (or, for dense, than its own row length).
     """
     path = Path(path)
-    with open(path, "rb") as f:
+    with files.open_bytes(path) as f:
         first = f.readline()
         f.seek(0)
         if first.strip(b"\r\n"):
@@ -197,18 +200,19 @@ def _dense_error(path: Path, buf: bytes, n: int, row: int) -> NoReturn:
     raise ParseError(path, "malformed dense loop matrix", line=row + 1)
 
 
-def read_times(path: Path, kind: str, expected_images: int | None = None) -> list[tuple[float, ...]]:
+def read_times(path: Path, kind: str, expected_images: int | None = None,
+               files: ConfinedFiles = UNCONFINED) -> list[tuple[float, ...]]:
     """``htmap_lc_N.txt`` or ``htmap_dtimes_N.txt`` → one tuple of seconds per line.
 
     ``lc`` lines hold 0, 4 or 5 fields (filter empty / small / full) and, after a batch sweep, k·N
-    lines (HTMAP.md B4), so the count must be a multiple of ``expected_images``; ``dtimes`` lines hold
-    3 fields, in thread-completion order rather than image order (B5). Every field ends in a tab.
+    lines (docs/htmap_reference.md §1.9 B4), so the count must be a multiple of ``expected_images``;
+    ``dtimes`` lines hold 3 fields, in thread-completion order rather than image order (B5). Every field ends in a tab.
     """
     if kind not in TIMES_FIELDS:
         raise ConfError(f"times kind must be one of {sorted(TIMES_FIELDS)}, got {kind!r}")
     path = Path(path)
     rows: list[tuple[float, ...]] = []
-    with open(path, "rb") as f:
+    with files.open_bytes(path) as f:
         for number, line in _lines(f):
             if line and not line.endswith(b"\t"):
                 raise ParseError(path, "each time must be followed by a tab", line=number)
@@ -245,17 +249,30 @@ class ResultSet:
         return "img2loc" in self.files and self.loops_file is not None
 
 
-def find_result_sets(folder: Path) -> dict[int, ResultSet]:
-    """Group ``folder``'s ``htmap_<kind>_<N>.txt`` files by N (ascending); other files are ignored."""
+def find_result_sets(folder: Path, files: ConfinedFiles | None = None) -> dict[int, ResultSet]:
+    """Group ``folder``'s ``htmap_<kind>_<N>.txt`` files by N (ascending); other files are ignored.
+
+    Args:
+        files: the opener (default: one confined to ``folder`` itself; pass the data root's so that
+            result files linked from elsewhere in the data root are accepted).
+    Raises:
+        NotFoundError: not a folder. PathError: a result file is a symlink leading outside ``files``.
+    """
     folder = Path(folder)
-    if not folder.is_dir():
+    files = folder_files(folder, files)
+    if not files.is_dir(folder):
         raise NotFoundError(f"not a folder: {folder}")
     found: dict[int, dict[str, Path]] = {}
-    for p in sorted(folder.iterdir()):
+    for p in files.iterdir(folder):
         m = FILE_RE.match(p.name)
-        if m and p.is_file():
+        if m and files.is_file(p):
             found.setdefault(int(m.group(2)), {})[m.group(1)] = p
     return {n: ResultSet(n, found[n]) for n in sorted(found)}
+
+
+def folder_files(folder: Path, files: ConfinedFiles | None) -> ConfinedFiles:
+    """``files``, or when None an opener confined to ``folder`` (the strictest that still reads it)."""
+    return files if files is not None else ConfinedFiles(folder, label=f"the folder {Path(folder).name}/")
 
 
 @dataclass(frozen=True, eq=False)
@@ -274,14 +291,17 @@ class HTMapResult:
         return len(self.img2loc)
 
 
-def load_result(folder: Path, inliers: int | None = None, expected_images: int | None = None) -> HTMapResult:
+def load_result(folder: Path, inliers: int | None = None, expected_images: int | None = None,
+                files: ConfinedFiles | None = None) -> HTMapResult:
     """Load ``img2loc`` and the loops (processed preferred over dense/sparse) of one run in ``folder``.
 
     Args:
         inliers: which run (the N of the names); may be left out when the folder holds only one.
         expected_images: the trajectory's sampled pose count, checked against both files.
+        files: the opener (see :func:`find_result_sets`).
     """
-    sets = {n: s for n, s in find_result_sets(folder).items() if s.loadable}
+    files = folder_files(folder, files)
+    sets = {n: s for n, s in find_result_sets(folder, files).items() if s.loadable}
     if not sets:
         raise NotFoundError(f"{folder}: no htmap_img2loc_N.txt with an htmap_loops[_processed]_N.txt")
     if inliers is None and len(sets) > 1:
@@ -291,9 +311,9 @@ def load_result(folder: Path, inliers: int | None = None, expected_images: int |
     chosen = sets[inliers if inliers is not None else next(iter(sets))]
     img_file = chosen.files["img2loc"]
     loops_file = chosen.files.get("loops_processed") or chosen.files["loops"]
-    img2loc = read_img2loc(img_file, expected_images)
+    img2loc = read_img2loc(img_file, expected_images, files)
     img2loc.flags.writeable = False
-    loops, form = read_loops(loops_file)
+    loops, form = read_loops(loops_file, files=files)
     if loops.n_images != len(img2loc):
         raise ParseError(loops_file, f"{loops.n_images} images, but {img_file.name} has {len(img2loc)}")
     return HTMapResult(img2loc, loops, chosen.inliers, (img_file, loops_file), form)

@@ -1,8 +1,8 @@
 """The mapper's per-image trace as JSON lines, ``htmap_trace_<t_inliers>.jsonl`` (not a C++ file).
 
 One object per image, in image order: ``image``, ``filter_size``, ``active``, ``llc_ids``, ``llc_sim``,
-``candidate``, ``posterior``, ``matches``, ``inliers``, ``loop``, ``new_location``, ``location`` (HTMAP.md §2's
-proposal; what FPLC and distinctiveness need, §4.3).
+``candidate``, ``posterior``, ``matches``, ``inliers``, ``loop``, ``new_location``, ``location``
+(the extra of docs/htmap_reference.md §2; what FPLC and distinctiveness need, §4.3).
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from odoviz_server.atomic import atomic_file
 from odoviz_server.errors import ParseError
+from odoviz_server.io.atomic import atomic_file
 
 TRACE_KEYS = ("image", "filter_size", "active", "llc_ids", "llc_sim", "candidate", "posterior", "matches",
               "inliers", "loop", "new_location", "location")

@@ -1,4 +1,4 @@
-"""Exact Hamming kNN, ratio tests and HTMap's geometric verification (HTMAP.md §1.5, §1.8).
+"""Exact Hamming kNN, ratio tests and HTMap's geometric verification (docs/htmap_reference.md §1.5, §1.8).
 
 * :func:`knn2_hamming`: the two nearest train descriptors of every query descriptor, exact (OpenCV's
   brute-force ``batchDistance``; ties go to the lower train index). Used by the location search
@@ -85,7 +85,7 @@ def ratio_matches(query: np.ndarray, train: np.ndarray, ratio: float = MATCH_RAT
 def geometric_inliers(query_xy: np.ndarray, query_desc: np.ndarray, cand_xy: np.ndarray, cand_desc: np.ndarray,
                       ratio: float = MATCH_RATIO, ransac_px: float = RANSAC_PX,
                       confidence: float = RANSAC_CONFIDENCE) -> Verification:
-    """Epipolar verification of a query image against a loop candidate (HTMAP.md §1.8).
+    """Epipolar verification of a query image against a loop candidate (docs/htmap_reference.md §1.8).
 
     Args:
         query_xy: (Q, 2) float pixel positions (col, row) aligned with query_desc (Q, 32) uint8.

@@ -6,9 +6,9 @@ distributed engine would implement instead of ``LocalExecutor``.
 """
 
 from odoviz_server.jobs.executor import Executor, LocalExecutor, Outcome, TaskSpec
+from odoviz_server.jobs.job_store import JobRecord, JobStateError, JobStore
 from odoviz_server.jobs.kinds import InputSpec, JobCancelled, JobEnv, JobKind, Reporter
 from odoviz_server.jobs.runner import JobRunner
-from odoviz_server.jobs.store import JobRecord, JobStateError, JobStore
 
 __all__ = ["Executor", "InputSpec", "JobCancelled", "JobEnv", "JobKind", "JobRecord", "JobRunner", "JobStateError",
            "JobStore", "LocalExecutor", "Outcome", "Reporter", "TaskSpec"]

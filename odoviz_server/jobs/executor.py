@@ -49,7 +49,7 @@ class TaskSpec:
         inputs: input name -> absolute path.
         workdir: absolute path of the (existing, empty) work folder.
         output_file: absolute path that receives the job's stdout/stderr (and a fault's traceback).
-        env: data root, state folder, plugin folders.
+        env: the server's settings and how a job builds the plugin registry (picklable).
     """
 
     kind: KindRef
@@ -181,11 +181,6 @@ class LocalExecutor:
             _kill(worker)
         for thread in self._threads:
             thread.join(timeout=KILL_WAIT_S + 1.0)
-
-    def worker_pids(self) -> list[int]:
-        """Process ids of the live workers (for tests and diagnostics)."""
-        with self._lock:
-            return [w.pid for w in self._workers if w is not None and w.process.is_alive()]
 
     # -- slots -----------------------------------------------------------------------------------
     def _running_worker(self, job_id: str) -> _Worker | None:

@@ -1,24 +1,42 @@
 """Job kinds: what a compute job does, which parameters and inputs it takes.
 
 A kind is a :class:`JobKind` subclass registered by a plugin with ``registry.add_job_kind(cls)``
-(built-in kinds are listed in :data:`BUILTIN_KINDS`). The server validates a submission in its own
-process (:meth:`JobKind.parse_params`, the declared :attr:`JobKind.inputs`), and a worker process
+(the built-in ones too, e.g. ``sample`` in ``plugins/curation_jobs.py``). The server validates a
+submission in its own process (:meth:`JobKind.parse_params`, the declared :attr:`JobKind.inputs`), and a worker process
 builds a fresh instance with no arguments and calls :meth:`JobKind.run`, so a kind keeps no state
 between jobs and must be importable (or loadable from its plugin file) in a child process.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, ClassVar, Literal, Protocol
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ValidationError
 
-from odoviz_server.errors import ConfError, OdovizError
+from odoviz_server.errors import ConfError, MissingExtraError, OdovizError
+from odoviz_server.io.confined import ConfinedFiles
 from odoviz_server.paths import resolve_in_root
+from odoviz_server.settings import Settings
+
+#: Optional extras of the package (pyproject ``[project.optional-dependencies]``) a kind may need,
+#: with the modules each provides; :attr:`JobKind.requires_extra` names one.
+EXTRA_MODULES: dict[str, tuple[str, ...]] = {"train": ("torch", "torchvision")}
+
+
+def missing_extra_module(extra: str) -> str | None:
+    """The first module of optional extra ``extra`` that is not installed (None: all are).
+
+    Looks the modules up without importing them, so listing kinds stays cheap.
+    """
+    import importlib.util
+
+    for module in EXTRA_MODULES.get(extra, ()):
+        if importlib.util.find_spec(module) is None:
+            return module
+    return None
 
 
 class JobCancelled(OdovizError):
@@ -29,7 +47,8 @@ class Reporter(Protocol):
     """What a running job talks to (implemented in the worker process by ``executor.py``).
 
     Attributes:
-        env: where the job runs (data root, state folder, plugin folders).
+        env: where the job runs: the server's settings (``env.data_root``, ``env.state_dir``, ...)
+            and ``env.registry()``.
     """
 
     env: JobEnv
@@ -47,31 +66,68 @@ class Reporter(Protocol):
         """Raise :class:`JobCancelled` when :meth:`cancelled` is true."""
 
 
+#: ``factory(plugin_dirs) -> Registry``: builds the plugin registry a job uses. It crosses into the
+#: worker process by pickling, so it must be a module-level function (the app passes
+#: ``odoviz_server.registry.build_registry``; the job framework sits below the registry and never imports it).
+RegistryFactory = Callable[[Sequence[Path]], Any]
+
+
 @dataclass(frozen=True)
 class JobEnv:
-    """The server context a job may need; plain paths so it crosses process boundaries.
+    """The server context a job may need: the server's settings and how to build its plugin registry.
+
+    Plain, picklable data, so it crosses process boundaries with the task (docs/jobs.md).
 
     Attributes:
-        data_root: the data root the job's inputs were resolved in.
-        state_dir: the server's state folder (e.g. its trajectory cache ``state_dir/"cache"``).
-        plugin_dirs: plugin folders, so a job can build the same parser registry as the server.
+        settings: the server's :class:`~odoviz_server.settings.Settings` (data root, state folder,
+            plugin folders, ...), exactly as the runner was given them.
+        registry_factory: builds the registry from ``settings.plugin_dirs``; None when the runner
+            gives its jobs none (then :meth:`registry` raises).
+        registry_cache: plugin folders -> the registry built for them. The worker process hands every
+            job an env sharing one cache, so the registry is built once per worker, not once per job.
     """
 
-    data_root: Path
-    state_dir: Path
-    plugin_dirs: tuple[Path, ...] = ()
+    settings: Settings
+    registry_factory: RegistryFactory | None = None
+    registry_cache: dict[tuple[Path, ...], Any] = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def data_root(self) -> Path:
+        """The data root the job's inputs were resolved in."""
+        return self.settings.data_root
+
+    def files(self) -> ConfinedFiles:
+        """The opener a job reads data-root files through (docs/parsers.md, "Opening files"): a
+        symlink leading outside the data root is refused with PathError, never read."""
+        return ConfinedFiles(self.data_root)
+
+    @property
+    def state_dir(self) -> Path:
+        """The server's state folder (its trajectory cache is ``state_dir/"cache"``)."""
+        return self.settings.state_dir
+
+    @property
+    def plugin_dirs(self) -> tuple[Path, ...]:
+        """The plugin folders the server loaded, so a job can build the same registry."""
+        return tuple(self.settings.plugin_dirs)
 
     def registry(self) -> Any:
-        """The plugin registry (built once per worker process and reused by its later jobs)."""
-        key = (self.plugin_dirs,)
-        if key not in _REGISTRIES:
-            from odoviz_server.registry import build_registry
+        """The plugin registry for :attr:`plugin_dirs` (built on first use, then reused from the cache).
 
-            _REGISTRIES[key] = build_registry(self.plugin_dirs)
-        return _REGISTRIES[key]
+        Raises:
+            ConfError: the runner was given no ``registry_factory``.
+        """
+        key = self.plugin_dirs
+        if key not in self.registry_cache:
+            if self.registry_factory is None:
+                raise ConfError("this job runner gives its jobs no plugin registry "
+                                "(build it with JobRunner(..., registry_factory=build_registry))")
+            self.registry_cache[key] = self.registry_factory(key)
+        return self.registry_cache[key]
 
-
-_REGISTRIES: dict[tuple[tuple[Path, ...]], Any] = {}
+    def sharing(self, cache: dict[tuple[Path, ...], Any]) -> JobEnv:
+        """This env with ``cache`` as its registry cache (the worker's one per process)."""
+        return replace(self, registry_cache=cache)
 
 
 @dataclass(frozen=True)
@@ -104,19 +160,33 @@ class JobKind:
         params_model: a pydantic model (``extra="forbid"``) of the parameters; a kind without one
             overrides :meth:`parse_params` (and :meth:`params_schema`).
         inputs: the declared input paths.
+        requires_extra: the optional extra the kind needs (a key of :data:`EXTRA_MODULES`, e.g.
+            ``"train"`` for PyTorch), or None. Without it installed the kind is still listed, with
+            ``available: false``, and a submission raises :class:`MissingExtraError`.
     """
 
     name: ClassVar[str] = ""
     description: ClassVar[str] = ""
     params_model: ClassVar[type[BaseModel] | None] = None
     inputs: ClassVar[tuple[InputSpec, ...]] = ()
+    requires_extra: ClassVar[str | None] = None
+
+    def check_available(self) -> None:
+        """Raise :class:`MissingExtraError` when the kind's optional extra is not installed."""
+        if self.requires_extra is not None:
+            missing = missing_extra_module(self.requires_extra)
+            if missing is not None:
+                raise MissingExtraError(self.requires_extra, f"job kind {self.name!r}", missing)
 
     def parse_params(self, raw: Mapping[str, Any]) -> Any:
         """The validated parameters (a ``params_model`` instance).
 
         Raises:
             ConfError: naming each bad parameter, e.g. ``params.every_m: Input should be ...``.
+            MissingExtraError: the kind's :attr:`requires_extra` is not installed (checked first, so a
+                submission without it fails at once, naming the extra).
         """
+        self.check_available()
         if self.params_model is None:
             if raw:
                 raise ConfError(f"job kind {self.name!r} takes no parameters, got {sorted(raw)}")
@@ -135,8 +205,10 @@ class JobKind:
 
     def describe(self) -> dict[str, Any]:
         """What ``GET /api/jobs/kinds`` lists for this kind."""
+        extra = self.requires_extra
         return {"name": self.name, "description": self.description, "params_schema": self.params_schema(),
-                "inputs": [spec.to_dict() for spec in self.inputs]}
+                "inputs": [spec.to_dict() for spec in self.inputs], "requires_extra": extra,
+                "available": extra is None or missing_extra_module(extra) is None}
 
     def run(self, params: Any, inputs: dict[str, Path], workdir: Path, reporter: Reporter) -> dict[str, Any]:
         """Do the work in ``workdir`` (an empty folder that becomes the result on success).
@@ -194,57 +266,6 @@ def plain_params(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [plain_params(v) for v in value]
     return value
-
-
-# -- built-in: adaptive sampling -------------------------------------------------------------
-
-class SampleParams(BaseModel):
-    """Parameters of the ``sample`` kind; an omitted threshold takes the parser's default."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    every_m: float | None = Field(default=None, ge=0, description="τ_d in metres")
-    every_deg: float | None = Field(default=None, ge=0, description="τ_θ in degrees ('inf' = uniform in distance)")
-    parser: str | None = Field(default=None, description="parser name (default: detect)")
-    conf: dict[str, Any] | None = Field(default=None, description="parser conf")
-
-
-class SampleKind(JobKind):
-    """Adaptive sampling (Algorithm 1) of one trajectory; the result is the sampled-poses export record."""
-
-    name = "sample"
-    description = "adaptively sample a trajectory; writes sampled_poses.json (docs/exports.md)"
-    params_model = SampleParams
-    inputs = (InputSpec("trajectory", "the trajectory file, relative to the data root", type="file"),)
-    output = "sampled_poses.json"
-
-    def run(self, params: SampleParams, inputs: dict[str, Path], workdir: Path,
-            reporter: Reporter) -> dict[str, Any]:
-        from odoviz_server import curation
-        from odoviz_server.exports import Traversal, write_export
-        from odoviz_server.paths import relative_to_root
-        from odoviz_server.store import TrajectoryStore
-
-        env = reporter.env
-        reporter.progress(0.0, "loading")
-        store = TrajectoryStore(env.registry(), env.state_dir / "cache", data_root=env.data_root)
-        loaded = store.open(inputs["trajectory"], params.parser, params.conf,
-                            lambda f, m: reporter.progress(0.8 * f, m))
-        reporter.check_cancelled()
-        traversal = Traversal.of(loaded)
-        reporter.progress(0.85, "sampling")
-        kept = curation.sample(traversal, params.every_m, params.every_deg)
-        write_export(workdir / self.output, curation.sampled_export(traversal, kept, env.data_root))
-        shown = relative_to_root(env.data_root, inputs["trajectory"])
-        reporter.log(f"{shown}: kept {len(kept.indices)} of {len(loaded.trajectory)} poses")
-        reporter.progress(1.0, "done")
-        return {"file": self.output, "trajectory": shown, "parser": loaded.parser.name,
-                "count": len(kept.indices), "total_poses": len(loaded.trajectory),
-                "every_m": kept.every_m, "every_deg": None if math.isinf(kept.every_deg) else kept.every_deg}
-
-
-#: Kinds every runner offers, before the plugins' ones.
-BUILTIN_KINDS: tuple[type[JobKind], ...] = (SampleKind,)
 
 
 def check_kind(kind: Any) -> type[JobKind]:

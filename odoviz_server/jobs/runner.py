@@ -1,7 +1,7 @@
 """The job service: kinds, the record store and an executor, joined.
 
 :class:`JobRunner` validates submissions (kind, parameters, inputs confined to the data root), keeps
-the records in :class:`~odoviz_server.jobs.store.JobStore`, hands tasks to an executor and turns its
+the records in :class:`~odoviz_server.jobs.job_store.JobStore`, hands tasks to an executor and turns its
 events into record updates: progress and the log tail are written at most every ``FLUSH_S``; state
 changes at once. Files of job ``<id>`` live in ``state_dir/jobs/<id>/``::
 
@@ -37,8 +37,7 @@ from odoviz_server.jobs.executor import (
     Outcome,
     TaskSpec,
 )
-from odoviz_server.jobs.kinds import BUILTIN_KINDS, JobEnv, JobKind, plain_params, resolve_inputs
-from odoviz_server.jobs.store import (
+from odoviz_server.jobs.job_store import (
     ACTIVE,
     FINAL,
     LOG_LINE_CHARS,
@@ -47,24 +46,15 @@ from odoviz_server.jobs.store import (
     JobStateError,
     JobStore,
 )
+from odoviz_server.jobs.kinds import JobEnv, JobKind, RegistryFactory, plain_params, resolve_inputs
 from odoviz_server.paths import resolve_in_root
+from odoviz_server.settings import Settings
 
 log = logging.getLogger("odoviz_server.jobs")
 FLUSH_S = 0.25  # progress/log tail reach the database at most this often per job
 HEARTBEAT_S = 2.0
 STALE_S = 30.0  # a runner without a heartbeat for this long is dead
-DEFAULT_WORKERS = 2
 ExecutorFactory = Callable[[EventSink], Executor]
-
-
-def default_workers(environ: Mapping[str, str] | None = None) -> int:
-    """``$ODOVIZ_JOB_WORKERS`` (>= 1) or DEFAULT_WORKERS. Raises ConfError for a bad value."""
-    text = (os.environ if environ is None else environ).get("ODOVIZ_JOB_WORKERS", "")
-    if not text:
-        return DEFAULT_WORKERS
-    if not text.isdigit() or int(text) < 1:
-        raise ConfError(f"ODOVIZ_JOB_WORKERS must be a whole number >= 1, got {text!r}")
-    return int(text)
 
 
 @dataclass
@@ -76,35 +66,37 @@ class _Live:
     message: str = ""
     tail: deque[str] = field(default_factory=lambda: deque(maxlen=LOG_TAIL_LINES))
     dirty: bool = False
-    last_write: float = 0.0
 
 
 class JobRunner:
     """Runs jobs of the given kinds; see the module docstring.
 
     Args:
-        state_dir: the server's state folder (database ``jobs.sqlite3`` and ``jobs/``).
-        data_root: inputs are paths relative to it.
-        kinds: JobKind subclasses (plugins' ones); the built-in kinds are added.
-        plugin_dirs: passed to jobs (``reporter.env``) so they can build the same registry.
-        max_workers: concurrency bound of the default executor (default: :func:`default_workers`).
+        settings: the server's settings: ``state_dir`` (database ``jobs.sqlite3`` and ``jobs/``),
+            ``data_root`` (inputs are paths relative to it), ``job_workers`` (concurrency bound of
+            the default executor); jobs get them as ``reporter.env.settings``.
+        kinds: JobKind subclasses: the registry's ``job_kinds`` (built-in kinds are plugins too).
+        registry_factory: ``factory(plugin_dirs) -> Registry``, a module-level function (it is
+            pickled into the worker processes), so jobs can build the server's plugin registry
+            (``reporter.env.registry()``); None gives jobs none.
         grace_s: seconds a job has to stop after a cancel before it is killed.
         executor_factory: ``factory(sink) -> Executor``; default a :class:`LocalExecutor`.
     Raises:
         PluginError: two kinds with one name.
     """
 
-    def __init__(self, state_dir: Path, data_root: Path, kinds: Iterable[type[JobKind]] = (), *,
-                 plugin_dirs: Sequence[Path] = (), max_workers: int | None = None, grace_s: float = 5.0,
+    def __init__(self, settings: Settings, kinds: Iterable[type[JobKind]] = (), *,
+                 registry_factory: RegistryFactory | None = None, grace_s: float = 5.0,
                  executor_factory: ExecutorFactory | None = None) -> None:
-        self.state_dir, self.data_root = Path(state_dir), Path(data_root)
-        self.env = JobEnv(self.data_root, self.state_dir, tuple(Path(p) for p in plugin_dirs))
+        self.settings = settings
+        self.state_dir, self.data_root = Path(settings.state_dir), Path(settings.data_root)
+        self.env = JobEnv(settings, registry_factory)
         self._kinds: dict[str, type[JobKind]] = {}
-        for kind in (*BUILTIN_KINDS, *kinds):
+        for kind in kinds:  # every kind comes from a plugin (the built-in ones too)
             if kind.name in self._kinds and self._kinds[kind.name] is not kind:
                 raise PluginError(f"job kind {kind.name!r} registered twice")
             self._kinds[kind.name] = kind
-        workers = default_workers() if max_workers is None else max_workers
+        workers = settings.job_workers
         self._factory = executor_factory or (lambda sink: LocalExecutor(sink, workers, grace_s))
         self.owner = uuid.uuid4().hex
         self._lock = threading.Lock()

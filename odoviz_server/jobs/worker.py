@@ -122,6 +122,7 @@ def worker_main(conn: Connection, cancel_event: Any, parent_pid: int) -> None:
         # terminal's Ctrl-C reaches only the parent, which decides what to cancel
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     faulthandler.enable()  # a segfault's traceback goes to fd 2, i.e. the job's output file
+    registries: dict[tuple[Path, ...], Any] = {}  # this process's plugin registries, shared by its jobs
     while True:
         try:
             if not conn.poll(IDLE_CHECK_S):
@@ -135,19 +136,29 @@ def worker_main(conn: Connection, cancel_event: Any, parent_pid: int) -> None:
             return
         _, job_id, task = message
         try:
-            conn.send(run_task(conn, cancel_event, task))
+            conn.send(run_task(conn, cancel_event, task, registries))
         except (BrokenPipeError, OSError):
             return
 
 
-def run_task(conn: Connection, cancel_event: Any, task: TaskSpec) -> tuple[str, Any]:
-    """Run one job; the closing message to send."""
-    reporter = PipeReporter(conn, cancel_event, task.env)
+def run_task(conn: Connection, cancel_event: Any, task: TaskSpec,
+             registries: dict[tuple[Path, ...], Any] | None = None) -> tuple[str, Any]:
+    """Run one job; the closing message to send.
+
+    Args:
+        registries: the worker's registry cache (plugin folders -> registry), so a registry the
+            job builds with ``reporter.env.registry()`` is reused by the worker's later jobs.
+    """
+    env = task.env if registries is None else task.env.sharing(registries)
+    reporter = PipeReporter(conn, cancel_event, env)
     with redirect_output(Path(task.output_file)):
         try:
             kind = task.kind.load()()
             params = kind.parse_params(task.params)
-            inputs = {name: Path(path) for name, path in task.inputs.items()}
+            # Checked again here: an input may have been swapped for a symlink out of the data
+            # root between the submission (when it was resolved) and now.
+            files = env.files()
+            inputs = {name: files.resolve(Path(path)) for name, path in task.inputs.items()}
             summary = kind.run(params, inputs, Path(task.workdir), reporter)
             if not isinstance(summary, dict):
                 raise TypeError(f"job kind {kind.name!r}: run() must return a dict, got {type(summary).__name__}")

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from fastapi import FastAPI
 
-from odoviz_server.tiles import TileSource
 from odoviz_server.viewer.hub import ViewerHub
 from odoviz_server.viewer.proxy import add_viewer_routes
 from odoviz_server.viewer.session import ViewerContext
+from odoviz_server.viewer.tiles import TileSource
 
 __all__ = ["ViewerHub", "mount_viewer"]
 

@@ -1,7 +1,7 @@
 """Listing the data root for the viewer's file browser (the "Data" folder of the GUI).
 
 Every folder a client names goes through :func:`~odoviz_server.paths.resolve_in_root`; symlinks that
-lead out of the data root are left out, as ``api/files.py`` does. Image files are not offered (they
+lead out of the data root are left out, as ``api/file_routes.py`` does. Image files are not offered (they
 are never trajectories, and image folders hold thousands), and a listing is capped.
 """
 

@@ -1,25 +1,30 @@
-"""The viewer's **Curation** folder: match the active trajectory's sampled poses in another loaded
+"""Folder "Curation" (a ``ViewerPanel``): match the active trajectory's sampled poses in another loaded
 traversal (Eq. 3.1) with the parameters of its "Match settings" sub-folder, show the matched poses
 and match lines, and download the curation exports (sampled poses, correspondences, location
-classes).
+classes). The panel owns the last match (``result``) and its two scene nodes, which follow time on
+z and offsets and go when one of the matched trajectories is removed.
 
-The maths are the pipelines of ``odoviz_server/curation.py`` (as the API and CLI use them); this
+The maths are the pipelines of ``odoviz_server/curation/pipelines.py`` (as the API and CLI use them); this
 module only turns their results into scene nodes and files for the browser.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from pathlib import Path
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from odoviz_server import curation
+from odoviz_server.curation import pipelines as curation
+from odoviz_server.curation.exports import Traversal, dumps
+from odoviz_server.curation.matching import Matches, MatchParams
 from odoviz_server.errors import OdovizError
-from odoviz_server.exports import Traversal, dumps
-from odoviz_server.matching import Matches, MatchParams
+from odoviz_server.viewer.extensions import PanelContext
 from odoviz_server.viewer.layers import TrajectoryLayer
+from odoviz_server.viewer.widgets import set_value
+
+if TYPE_CHECKING:
+    from viser import LineSegmentsHandle, PointCloudHandle
 
 NONE = "(none)"
 #: Colours of the match lines and of the matched poses of the target (blue, as the selection).
@@ -36,7 +41,7 @@ SETTINGS = {
     "tau_beta_theta_deg": ("τ βθ deg", f"above this accumulated turn β is relaxed; ≥ {1e9:g} = ∞"),
 }
 INFINITE_AT = 1e9
-#: Most match lines drawn (lines cost ~10x points in the browser, VISER.md §7).
+#: Most match lines drawn (lines cost ~10x points in the browser, docs/viser_notes.md §7).
 MAX_LINES = 10_000
 
 
@@ -55,22 +60,21 @@ def match_segments(reference: np.ndarray, queries: np.ndarray, target: np.ndarra
 
 
 class CurationPanel:
-    """GUI of one session for matching and exports.
+    """Folder "Curation" of one tab.
 
     Args:
-        gui: the client's ``client.gui``.
-        scene: the client's ``client.scene`` (match lines and matched poses are drawn there).
-        layers: called for the session's current layers (the active one first).
-        download: ``client.send_file_download``.
-        data_root: exported paths are written relative to it.
+        context: the tab's panel context: ``scene`` gets the match lines and matched poses,
+            ``layers()`` are the trajectories (the active one first), ``download`` sends the exports,
+            whose paths are written relative to ``data_root``.
     """
 
-    def __init__(self, gui: Any, scene: Any, layers: Callable[[], Sequence[TrajectoryLayer]],
-                 download: Callable[[str, bytes], None], data_root: Path) -> None:
-        self.scene, self.layers, self.download, self.data_root = scene, layers, download, data_root
+    def __init__(self, context: PanelContext) -> None:
+        self.scene, self.layers, self.download = context.scene, context.layers, context.download
+        self.data_root = context.data_root
         self.result: tuple[TrajectoryLayer, TrajectoryLayer, Matches, MatchParams] | None = None
-        self._lines: Any = None
-        self._matched: Any = None
+        self._lines: LineSegmentsHandle | None = None
+        self._matched: PointCloudHandle | None = None
+        gui = context.gui
         with gui.add_folder("Curation"):
             self.target = gui.add_dropdown("Match against", options=(NONE,), initial_value=NONE)
             with gui.add_folder("Match settings", expand_by_default=False):
@@ -83,17 +87,17 @@ class CurationPanel:
             self.samples = gui.add_button("Download samples")
             self.pairs = gui.add_button("Download correspondences")
             self.classes = gui.add_button("Download location classes")
-        self.button.on_click(lambda _: self.match())
-        self.samples.on_click(lambda _: self.export_samples())
-        self.pairs.on_click(lambda _: self.export_correspondences())
-        self.classes.on_click(lambda _: self.export_location_classes())
+        self.button.on_click(lambda _: _run(self.match))
+        self.samples.on_click(lambda _: _run(self.export_samples))
+        self.pairs.on_click(lambda _: _run(self.export_correspondences))
+        self.classes.on_click(lambda _: _run(self.export_location_classes))
 
     def refresh_targets(self) -> None:
         """Offer every loaded trajectory but the active one as a target."""
         options = tuple(layer.label for layer in list(self.layers())[1:]) or (NONE,)
         self.target.options = options
         if self.target.value not in options:
-            self.target.value = options[0]
+            set_value(self.target, options[0])
 
     def params(self) -> MatchParams:
         """The "Match settings" as :class:`MatchParams` (numbers ≥ ``INFINITE_AT`` read as ∞).
@@ -175,7 +179,7 @@ class CurationPanel:
         return data
 
     def export_location_classes(self) -> bytes | None:
-        """Send the location classes (METHODS.md §4, default d_loc, θ_loc, g₊, g₋) of the active
+        """Send the location classes (docs/methods.md §4, default d_loc, θ_loc, g₊, g₋) of the active
         trajectory, densely matched in the chosen target, as a JSON download."""
         pair = self._pair()
         if pair is None:
@@ -193,6 +197,17 @@ class CurationPanel:
                                f"{len(result.classes)} classes")
         return data
 
+    # -- ViewerPanel -----------------------------------------------------------------------------
+    def layers_changed(self) -> None:
+        """Forget the match when one of its trajectories was removed; offer the targets again."""
+        layers = self.layers()
+        if self.result is not None and not all(layer in layers for layer in self.result[:2]):
+            self.clear()
+        self.refresh_targets()
+
+    def close(self) -> None:
+        """No threads; the nodes go with the client."""
+
     def _pair(self) -> tuple[TrajectoryLayer, TrajectoryLayer] | None:
         layers = list(self.layers())
         target = next((la for la in layers[1:] if la.label == self.target.value), None)
@@ -203,6 +218,11 @@ class CurationPanel:
             if handle is not None:
                 handle.remove()
         self._lines = self._matched = None
+
+
+def _run(action: Callable[[], object]) -> None:
+    """A button's action; what it returns (the match, the bytes sent) is for direct callers."""
+    action()
 
 
 def _traversal(layer: TrajectoryLayer) -> Traversal:

@@ -1,4 +1,4 @@
-"""Pure geometry of the 3D view (METHODS.md §5): view offsets, time on z, re-centring, colours,
+"""Pure geometry of the 3D view (docs/methods.md §5): view offsets, time on z, re-centring, colours,
 decimation, picking and the follow camera. numpy only: no viser, no I/O.
 
 Frames:
@@ -6,7 +6,7 @@ Frames:
       frame otherwise; see ``Trajectory.meta.frame``).
     * *view frame*: the data frame after :func:`apply_offsets`; the viewer treats its z as up.
     * *scene frame*: the view frame after :func:`lift` and re-centring on a local ``origin``
-      (:func:`scene_positions`): small float32 numbers, as viser needs (VISER.md §3).
+      (:func:`scene_positions`): small float32 numbers, as viser needs (docs/viser_notes.md §3).
 """
 
 from __future__ import annotations
@@ -21,12 +21,12 @@ from typing import Any
 import numpy as np
 
 from odoviz_server.errors import ConfError
-from odoviz_server.parser import Offsets
-from odoviz_server.trajectory import Trajectory
+from odoviz_server.model.parser_base import Offsets
+from odoviz_server.model.trajectory import Trajectory
 
 AXES = ("x", "y", "z")
 LIFT_MODES = ("time", "index", "flat", "altitude")
-#: Rotation edits in the GUI snap to multiples of this (METHODS.md §5).
+#: Rotation edits in the GUI snap to multiples of this (docs/methods.md §5).
 SNAP_DEG = 45.0
 
 Vec3 = tuple[float, float, float]
@@ -73,7 +73,7 @@ class ViewOffsets:
 
     @classmethod
     def from_parser(cls, offsets: Offsets) -> ViewOffsets:
-        """The viewer's form of a parser's :class:`~odoviz_server.parser.Offsets` (axis names -> numbers)."""
+        """The viewer's form of a parser's :class:`~odoviz_server.model.parser_base.Offsets` (axis names -> numbers)."""
         return cls(position_m=offsets.position_m, rotation_deg=offsets.rotation_deg,
                    invert_position=offsets.invert_position, invert_rotation=offsets.invert_rotation,
                    swap_position=_axis_pair(offsets.swap_position, "swap_position"),
@@ -196,7 +196,7 @@ def apply_offsets(xyz: np.ndarray, offsets: ViewOffsets) -> np.ndarray:
 # -- time on z and the scene frame -----------------------------------------------------------------
 def lift(xyz: np.ndarray, times_s: np.ndarray, indices: np.ndarray, mode: str, rate: float,
          t0_s: float | None = None) -> np.ndarray:
-    """View-frame points with z replaced so that traversals separate vertically (METHODS.md §5).
+    """View-frame points with z replaced so that traversals separate vertically (docs/methods.md §5).
 
     Modes: ``"time"``: z = (t - t0)·rate (rate in m/s; t0 = ``t0_s`` or the first finite time),
     ``"index"``: z = index·rate (m per pose), ``"flat"``: z = 0, ``"altitude"``: z unchanged.
@@ -295,7 +295,7 @@ def gradient_colors(n: int, start_rgb: RGB = (255, 0, 0), end_rgb: RGB = (255, 1
 
 
 def trajectory_palette(k: int) -> tuple[RGB, RGB]:
-    """(start_rgb, end_rgb) of the k-th trajectory shown: k = 0 red -> orange (METHODS.md §5), then
+    """(start_rgb, end_rgb) of the k-th trajectory shown: k = 0 red -> orange (docs/methods.md §5), then
     blue, green, purple, cyan, pink, yellow, ... each a 35° hue sweep; past the table the hues repeat
     darker."""
     if k < 0:
@@ -315,7 +315,7 @@ def _hsv(hue_deg: float, value: float) -> RGB:
 def viridis_colors(values: np.ndarray, clip_percentile: float = 90.0) -> np.ndarray:
     """(N, 3) uint8 viridis colours of ``values`` (e.g. point depths), the range being from the
     minimum to the ``clip_percentile``-th percentile: values above it get the top colour, so a few
-    far points do not squeeze the rest into one colour (METHODS.md §5). NaN gets the bottom colour."""
+    far points do not squeeze the rest into one colour (docs/methods.md §5). NaN gets the bottom colour."""
     if not 0.0 < clip_percentile <= 100.0:
         raise ConfError(f"clip_percentile must be in (0, 100], got {clip_percentile}")
     v = np.asarray(values, np.float64).ravel()

@@ -1,10 +1,10 @@
 """The viser server behind one app's ``/viewer``: started on first use, stopped at app shutdown.
 
-viser owns its socket and asyncio loop (VISER.md §1), so it listens on the loopback interface at a
+viser owns its socket and asyncio loop (docs/viser_notes.md §1), so it listens on the loopback interface at a
 port the OS picks (``port=0``) and the FastAPI proxy (``proxy.py``) is the only way in. Each
 connected browser tab is a viser client and gets its own :class:`~odoviz_server.viewer.session.Session`,
 built in ``on_client_connect`` and dropped on disconnect. Parsed trajectories are shared through the
-app's :class:`~odoviz_server.store.TrajectoryStore`.
+app's :class:`~odoviz_server.model.trajectory_store.TrajectoryStore`.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 as clickable markers.
 
 * Points: every valid pose, decimated to at most :data:`MAX_POINTS` (the full data stays on the
-  server), re-centred on the session's origin and sent as float32 (VISER.md §3: float16 quantises
+  server), re-centred on the session's origin and sent as float32 (docs/viser_notes.md §3: float16 quantises
   far from the origin), coloured by a gradient along time (``trajectory_palette``).
 * Markers: the adaptively sampled poses (at most :data:`MAX_MARKERS`), small boxes pointing along
   the direction of travel, one ``add_batched_meshes_simple`` call; a click gives ``instance_index``.
@@ -22,14 +22,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from odoviz_server.parser import Parser
-from odoviz_server.rotations import matrix_to_wxyz
-from odoviz_server.sampling import sample_steps
-from odoviz_server.store import LoadedTrajectory
+from odoviz_server.curation.sampling import sample_steps
+from odoviz_server.model.parser_base import Parser
+from odoviz_server.model.rotations import matrix_to_wxyz
+from odoviz_server.model.trajectory_store import LoadedTrajectory
 from odoviz_server.viewer.geometry import (
     ViewOffsets,
     apply_offsets,
@@ -41,10 +41,17 @@ from odoviz_server.viewer.geometry import (
 )
 
 if TYPE_CHECKING:
-    from viser import SceneApi
+    from viser import (
+        BatchedMeshHandle,
+        CameraFrustumHandle,
+        PointCloudHandle,
+        SceneApi,
+        SceneNodeHandle,
+        SceneNodePointerEvent,
+    )
 
-    from odoviz_server.sampling import Steps
-    from odoviz_server.trajectory import Trajectory
+    from odoviz_server.curation.sampling import Steps
+    from odoviz_server.model.trajectory import Trajectory
 
 #: Most points drawn per trajectory; 1,000,000 poses load without freezing the browser.
 MAX_POINTS = 200_000
@@ -66,14 +73,14 @@ PickHandler = Callable[["TrajectoryLayer", int], None]
 
 @dataclass(frozen=True)
 class View:
-    """Time-on-z settings (METHODS.md §5): ``mode`` in time|index|flat|altitude, ``rate`` the lift per
+    """Time-on-z settings (docs/methods.md §5): ``mode`` in time|index|flat|altitude, ``rate`` the lift per
     second (time) or per pose (index), metres."""
 
     mode: str = "time"
     rate: float = 0.5
 
 
-def warm_up(scene: SceneApi) -> list[Any]:
+def warm_up(scene: SceneApi) -> list[SceneNodeHandle]:
     """Draw one tiny point and one tiny marker, of the kinds a trajectory uses, before anything is
     loaded: the browser compiles their shaders now (seconds under software GL), not after the first
     Load click. The caller removes them once a trajectory is drawn."""
@@ -116,16 +123,16 @@ class TrajectoryLayer:
         self.sampled = np.zeros(0, np.int64)
         self.markers = np.zeros(0, np.int64)
         self.selected: int | None = None
-        self._cloud: Any = None
-        self._marker_handle: Any = None
+        self._cloud: PointCloudHandle | None = None
+        self._marker_handle: BatchedMeshHandle | None = None
         self.marker_size = 1.0
         self.point_size = 0.1
         #: Sampled poses each side of the selection drawn as camera frustums (0 = none).
         self.frustum_window = 0
-        self._frustums: list[Any] = []
+        self._frustums: list[CameraFrustumHandle] = []
         #: Point cloud shown (when the trajectory has one) and its colour range's top percentile.
         self.cloud_shown, self.cloud_percentile = True, 90.0
-        self._depth_cloud: Any = None
+        self._depth_cloud: PointCloudHandle | None = None
         self._cloud_drawn = np.zeros(0, np.int64)
         self._view, self._origin = View(), np.zeros(3)
 
@@ -253,7 +260,7 @@ class TrajectoryLayer:
         markers = self.markers
 
         @handle.on_click
-        def _(event: Any) -> None:
+        def _(event: SceneNodePointerEvent[BatchedMeshHandle]) -> None:
             index = event.instance_index
             if index is not None and 0 <= index < len(markers):
                 self.on_pick(self, int(markers[index]))

@@ -1,4 +1,4 @@
-"""Links that open a pose in a web map or in street view (METHODS.md §5, the image panel).
+"""Links that open a pose in a web map or in street view (docs/methods.md §5, the image panel).
 
 Pure string building: nothing here touches the network.
 """

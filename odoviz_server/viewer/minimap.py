@@ -1,7 +1,7 @@
-"""The image panel's small map (METHODS.md §5): the whole track drawn with OpenCV, north up, equal
+"""The image panel's small map (docs/methods.md §5): the whole track drawn with OpenCV, north up, equal
 scale on both axes, the selected pose as a marker with a heading tick.
 
-Map tiles when reachable: for a lon/lat track and a :class:`~odoviz_server.tiles.TileSource`, the
+Map tiles when reachable: for a lon/lat track and a :class:`~odoviz_server.viewer.tiles.TileSource`, the
 tiles are fetched in a background thread while the bare track is shown; when they are all there
 the track is redrawn on them in Web Mercator and ``on_ready`` is called (the panel then shows the
 current pose again). Without a source, without network, or for a metric track (KITTI, NVM), the
@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from odoviz_server.errors import ConfError
-from odoviz_server.tiles import MercatorTransform, TileSource, tile_map
+from odoviz_server.viewer.tiles import MercatorTransform, TileSource, tile_map
 
 BACKGROUND_RGB = (245, 245, 240)
 TRACK_RGB = (40, 90, 200)

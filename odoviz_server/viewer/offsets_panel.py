@@ -1,22 +1,26 @@
-"""Folder "Offsets": how the active trajectory's data frame is placed in the z-up view frame
-(METHODS.md §5; the order of the steps is :func:`~odoviz_server.viewer.geometry.apply_offsets`'s).
+"""Folder "Offsets" (a ``ViewerPanel``): how the active trajectory's data frame is placed in the z-up view frame
+(docs/methods.md §5; the order of the steps is :func:`~odoviz_server.viewer.geometry.apply_offsets`'s).
 
 Labels are a contract (tests, docs/viewer.md): markdown ``Offsets of: <trajectory>``, vectors
 "Position m" and "Rotation deg" (step 45°; rotations snap to multiples of 45°), checkboxes
 "Invert x", "Invert y", "Invert z" (position) and "Invert rx", "Invert ry", "Invert rz" (rotation
 angles), dropdowns "Swap position" and "Swap rotation" (none, x↔y, y↔z, x↔z), number "Scale",
-button "Reset to parser defaults". The panel holds widgets only: every change calls
-``on_change(ViewOffsets)`` (the session re-places the active trajectory at once), the button calls
-``on_reset()``; :meth:`OffsetsPanel.show` points it at a trajectory without calling back.
+button "Reset to parser defaults". Every change places the active trajectory again at once
+(``tab.set_offsets``), the button gives it its parser's offsets again; when the tab's active
+trajectory changes the panel shows its offsets, without calling back.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from odoviz_server.errors import ConfError
+from odoviz_server.viewer.extensions import PanelContext
 from odoviz_server.viewer.geometry import SNAP_DEG, ViewOffsets
+from odoviz_server.viewer.widgets import set_value
+
+if TYPE_CHECKING:
+    from viser import GuiInputHandle
 
 #: Swap dropdown options and the axis pairs they stand for.
 SWAPS: dict[str, tuple[int, int] | None] = {"none": None, "x↔y": (0, 1), "y↔z": (1, 2), "x↔z": (0, 2)}
@@ -36,18 +40,17 @@ def swap_label(pair: tuple[int, int] | None) -> str:
 
 
 class OffsetsPanel:
-    """Folder "Offsets" of one client's GUI.
+    """Folder "Offsets" of one tab.
 
     Args:
-        gui: the client's GUI API (``client.gui``).
-        on_change: called with the edited offsets (rotations already snapped to 45°).
-        on_reset: called when "Reset to parser defaults" is pressed.
+        context: the tab's panel context.
     """
 
-    def __init__(self, gui: Any, on_change: Callable[[ViewOffsets], None],
-                 on_reset: Callable[[], None]) -> None:
-        self.on_change = on_change
+    def __init__(self, context: PanelContext) -> None:
+        self.tab = context.tab
         self._quiet = False
+        self._shown: tuple[str | None, ViewOffsets] | None = None
+        gui = context.gui
         with gui.add_folder("Offsets", expand_by_default=False):
             self.target = gui.add_markdown(NO_TRAJECTORY)
             self.position = gui.add_vector3("Position m", (0.0, 0.0, 0.0), step=0.1,
@@ -62,10 +65,12 @@ class OffsetsPanel:
             self.swap_rotation = gui.add_dropdown("Swap rotation", tuple(SWAPS), initial_value="none")
             self.scale = gui.add_number("Scale", 1.0, min=MIN_SCALE, step=0.01, hint="uniform scale, > 0")
             self.reset = gui.add_button("Reset to parser defaults")
-        for handle in (self.position, self.rotation, *self.invert_position, *self.invert_rotation,
-                       self.swap_position, self.swap_rotation, self.scale):
+        inputs: tuple[GuiInputHandle[Any], ...] = (
+            self.position, self.rotation, *self.invert_position, *self.invert_rotation, self.swap_position,
+            self.swap_rotation, self.scale)
+        for handle in inputs:
             handle.on_update(lambda _: self._changed())
-        self.reset.on_click(lambda _: None if self._quiet else on_reset())
+        self.reset.on_click(lambda _: None if self._quiet else self.reset_offsets())
         self._set_disabled(True)
 
     def read(self) -> ViewOffsets:
@@ -85,21 +90,47 @@ class OffsetsPanel:
 
     def show(self, label: str | None, offsets: ViewOffsets) -> None:
         """Show ``offsets`` of trajectory ``label`` (None: nothing loaded) without calling back."""
+        self._shown = (label, offsets)
         self._quiet = True
         try:
             self.target.content = NO_TRAJECTORY if label is None else f"Offsets of: `{label}`"
-            self.position.value = offsets.position_m
-            self.rotation.value = offsets.rotation_deg
+            set_value(self.position, offsets.position_m)
+            set_value(self.rotation, offsets.rotation_deg)
             for box, flag in zip(self.invert_position, offsets.invert_position, strict=True):
-                box.value = flag
+                set_value(box, flag)
             for box, flag in zip(self.invert_rotation, offsets.invert_rotation, strict=True):
-                box.value = flag
-            self.swap_position.value = swap_label(offsets.swap_position)
-            self.swap_rotation.value = swap_label(offsets.swap_rotation)
-            self.scale.value = offsets.scale
+                set_value(box, flag)
+            set_value(self.swap_position, swap_label(offsets.swap_position))
+            set_value(self.swap_rotation, swap_label(offsets.swap_rotation))
+            set_value(self.scale, offsets.scale)
             self._set_disabled(label is None)
         finally:
             self._quiet = False
+
+    def reset_offsets(self, label: str | None = None) -> None:
+        """Give trajectory ``label`` (None: the active one) its parser's default offsets again."""
+        with self.tab.lock:
+            layer = self.tab.active if label is None else next(
+                (la for la in self.tab.layers if la.label == label), None)
+            if layer is None:
+                return
+            self.tab.set_offsets(layer.default_offsets, layer.label)
+            if layer is self.tab.active:
+                self.show(layer.label, layer.offsets)
+
+    # -- ViewerPanel -----------------------------------------------------------------------------
+    def layers_changed(self) -> None:
+        """Show the active trajectory's offsets (or nothing loaded)."""
+        layer = self.tab.active
+        shown = (None, ViewOffsets()) if layer is None else (layer.label, layer.offsets)
+        if shown != self._shown:
+            self.show(*shown)
+
+    def redraw(self) -> None:
+        """The widgets already show what was set."""
+
+    def close(self) -> None:
+        """No threads."""
 
     def _changed(self) -> None:
         if self._quiet:
@@ -111,10 +142,10 @@ class OffsetsPanel:
         if offsets.rotation_deg != tuple(float(v) for v in self.rotation.value):
             self._quiet = True
             try:
-                self.rotation.value = offsets.rotation_deg  # show the snapped angles
+                set_value(self.rotation, offsets.rotation_deg)  # show the snapped angles
             finally:
                 self._quiet = False
-        self.on_change(offsets)
+        self.tab.set_offsets(offsets)
 
     def _set_disabled(self, disabled: bool) -> None:
         for handle in (self.position, self.rotation, *self.invert_position, *self.invert_rotation,

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from odoviz_server.errors import OdovizError
-from odoviz_server.images import default_camera, pose_image
+from odoviz_server.model.pose_images import default_camera, pose_image
 from odoviz_server.viewer.geometry import nearest_pose_to_ray, track_headings_deg
 from odoviz_server.viewer.layers import TrajectoryLayer
 

@@ -1,12 +1,11 @@
-"""Stepping through poses and replaying them (METHODS.md §5, "Animate").
+"""Stepping through poses and replaying them (docs/methods.md §5, "Animate").
 
 * :func:`step_pose` is the pure rule: the next or previous pose of a sequence (the sampled poses,
   or all valid poses) from the current one, clamped or wrapped at the ends.
 * :class:`Player` is one session's replay thread: it calls ``step()`` every ``delay`` until paused,
   until ``step()`` says there is nothing left, or until the session closes.
-* :class:`AnimatePanel` is the folder "Animate" (button "Play"/"Pause", number "Delay (ms)",
-  checkbox "Follow camera", dropdown "Step over"); :func:`add_step_keys` registers the hotkeys
-  N (next) and P (previous) through viser's command palette.
+
+The folder "Animate" that drives them is animate_panel.py.
 """
 
 from __future__ import annotations
@@ -14,16 +13,13 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 
 log = logging.getLogger(__name__)
 
-STEP_OVER = ("sampled", "all")
-DEFAULT_DELAY_MS = 200.0
+#: The shortest time between two replayed poses, milliseconds.
 MIN_DELAY_MS = 10.0
-PLAY, PAUSE = "Play", "Pause"
 
 
 def step_pose(sequence: np.ndarray, current: int | None, delta: int, wrap: bool = False) -> int | None:
@@ -112,43 +108,3 @@ class Player:
             halt.set()
             if stopped_by_itself and self._on_stop is not None and not self.closed:
                 self._on_stop()
-
-
-class AnimatePanel:
-    """Folder "Animate". ``on_toggle()`` follows the Play/Pause button; the other widgets are read
-    by the session (:attr:`delay_ms`, :attr:`follow`, :attr:`step_over`)."""
-
-    def __init__(self, gui: Any, on_toggle: Callable[[], None]) -> None:
-        with gui.add_folder("Animate"):
-            self.button = gui.add_button(PLAY, hint="replay pose by pose (the selection is pinned)")
-            self.delay = gui.add_number("Delay (ms)", initial_value=DEFAULT_DELAY_MS, min=MIN_DELAY_MS,
-                                        max=10_000.0, step=10.0, hint="time between two poses")
-            self.follow_camera = gui.add_checkbox("Follow camera", initial_value=True,
-                                                  hint="the camera chases the replayed pose")
-            self.over = gui.add_dropdown("Step over", STEP_OVER, initial_value=STEP_OVER[0],
-                                         hint="the sampled poses or every valid pose (also for Next/Previous)")
-        self.button.on_click(lambda _: on_toggle())
-
-    @property
-    def delay_ms(self) -> float:
-        return max(float(self.delay.value), MIN_DELAY_MS)
-
-    @property
-    def follow(self) -> bool:
-        return bool(self.follow_camera.value)
-
-    @property
-    def step_over(self) -> str:
-        return str(self.over.value)
-
-    def show_playing(self, playing: bool) -> None:
-        self.button.label = PAUSE if playing else PLAY
-
-
-def add_step_keys(gui: Any, on_step: Callable[[int], object]) -> tuple[Any, Any]:
-    """Hotkeys N (next pose) and P (previous pose), listed in viser's command palette (Ctrl/Cmd+K)."""
-    nxt = gui.add_command("Next pose", description="select the next pose", hotkey="N")
-    prev = gui.add_command("Previous pose", description="select the previous pose", hotkey="P")
-    nxt.on_trigger(lambda _: on_step(1))
-    prev.on_trigger(lambda _: on_step(-1))
-    return nxt, prev

@@ -1,4 +1,4 @@
-"""FastAPI routes that make viser appear mounted at ``/viewer`` on the app's own origin (VISER.md §2).
+"""FastAPI routes that make viser appear mounted at ``/viewer`` on the app's origin (docs/viser_notes.md §2).
 
 * ``GET /viewer/`` serves viser's single-file client (``viser/client/build/index.html``, gzip when
   the browser accepts it). The client derives its websocket URL from the page URL (http→ws, trailing

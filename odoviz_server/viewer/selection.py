@@ -1,4 +1,4 @@
-"""What the info panel says about a selected pose (METHODS.md §5): a GFM table in markdown.
+"""What the info panel says about a selected pose (docs/methods.md §5): a GFM table in markdown.
 
 Pure functions of a loaded trajectory and a pose position, so they are tested without a browser.
 """
@@ -9,7 +9,7 @@ import math
 from datetime import UTC, datetime
 
 from odoviz_server.errors import ConfError
-from odoviz_server.store import LoadedTrajectory
+from odoviz_server.model.trajectory_store import LoadedTrajectory
 from odoviz_server.viewer.links import osm_url, street_view_url
 
 NONE = "—"

@@ -1,4 +1,5 @@
-"""The viewer's savable state (METHODS.md §5, "Save and restore") and the folder "State".
+"""The viewer's savable state (docs/methods.md §5, "Save and restore"): the JSON model and the
+saved/changed rule.
 
 :class:`ViewerState` is what a tab can save and restore: the loaded files with their parser,
 sampling thresholds and offsets, time-on-z mode and rate, the active trajectory, the selection
@@ -8,22 +9,17 @@ a ``version`` number) so the same text goes to the browser's local storage (one 
 per user and browser), to a downloaded file and back from an uploaded one.
 
 :class:`SaveTracker` decides the indicator ("saved" / "changed since last save") by comparing the
-canonical JSON of the current state with the last saved one; :class:`StatePanel` holds the widgets.
+canonical JSON of the current state with the last saved one. What goes in and comes out of a tab
+is view_state.py's business; the folder "State" is state_panel.py.
 """
 
 from __future__ import annotations
 
-import logging
-import math
-import threading
-from collections.abc import Callable
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from odoviz_server.errors import ConfError
-
-log = logging.getLogger(__name__)
 
 #: Bumped when the layout changes incompatibly; older or newer states are refused with a message.
 STATE_VERSION = 1
@@ -36,8 +32,6 @@ CAMERA_DECIMALS = 3
 NOT_SAVED = "State: not saved yet"
 SAVED = "State: saved"
 CHANGED = "State: changed since last save"
-#: How often the State folder compares the tab's state with the last save, seconds.
-WATCH_PERIOD_S = 0.5
 
 
 Mode = Literal["time", "index", "flat", "altitude"]
@@ -112,15 +106,6 @@ class ViewerState(_Model):
         return state
 
 
-def deg_to_json(every_deg: float) -> float | None:
-    """∞ (never sample by heading) as None, for JSON."""
-    return None if math.isinf(every_deg) else float(every_deg)
-
-
-def deg_from_json(every_deg: float | None) -> float:
-    return math.inf if every_deg is None else float(every_deg)
-
-
 def camera_view(position: Any, look_at: Any) -> CameraView:
     """A :class:`CameraView` rounded to :data:`CAMERA_DECIMALS`."""
     def r(v: Any) -> tuple[float, float, float]:
@@ -143,61 +128,3 @@ class SaveTracker:
         if self.saved is None:
             return NOT_SAVED
         return SAVED if state.to_json() == self.saved else CHANGED
-
-
-class StatePanel:
-    """Folder "State": buttons "Save", "Download state", upload "Import state", a hidden
-    "Restore last session" (shown when the browser holds a saved state) and the indicator markdown.
-
-    Args:
-        gui: the client's GUI API.
-        on_save, on_download, on_restore_saved: button callbacks (no arguments).
-        on_import: called with the uploaded file's bytes.
-    """
-
-    def __init__(self, gui: Any, on_save: Callable[[], object], on_download: Callable[[], object],
-                 on_import: Callable[[bytes], object], on_restore_saved: Callable[[], object]) -> None:
-        with gui.add_folder("State"):
-            self.restore_saved = gui.add_button("Restore last session", visible=False,
-                                                hint="load the files and settings saved in this browser")
-            self.save = gui.add_button("Save", hint="keep this view, its files and settings in this browser")
-            self.download = gui.add_button("Download state", hint="the same state as a JSON file")
-            self.upload = gui.add_upload_button("Import state", mime_type="application/json",
-                                                hint="restore a downloaded state file")
-            self.indicator = gui.add_markdown(NOT_SAVED)
-            self.message = gui.add_markdown("")
-        self.save.on_click(lambda _: on_save())
-        self.download.on_click(lambda _: on_download())
-        self.restore_saved.on_click(lambda _: on_restore_saved())
-        self.upload.on_upload(lambda _: on_import(bytes(self.upload.value.content)))
-
-    def show(self, indicator: str) -> None:
-        if self.indicator.content != indicator:
-            self.indicator.content = indicator
-
-    def say(self, message: str) -> None:
-        self.message.content = message
-
-
-class Watcher:
-    """A daemon thread calling ``tick()`` every ``period_s`` until :meth:`close` (the session ended)."""
-
-    def __init__(self, tick: Callable[[], None], period_s: float = WATCH_PERIOD_S) -> None:
-        self._stop = threading.Event()
-        self._tick, self._period = tick, period_s
-        self.thread = threading.Thread(target=self._run, name="odoviz-state-watch", daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.wait(self._period):
-            try:
-                self._tick()
-            except Exception:  # e.g. the client went away mid-update; close() ends the loop
-                if self._stop.is_set():
-                    return
-                log.exception("viewer: state watcher tick failed")
-
-    def close(self, timeout_s: float = 5.0) -> None:
-        self._stop.set()
-        if self.thread is not threading.current_thread():
-            self.thread.join(timeout_s)

@@ -141,7 +141,7 @@ def open_real_viewer(browser: Any, real_viewer_url: str) -> Iterator[Any]:
 
 @pytest.fixture()
 def open_real_page(browser: Any, real_viewer_url: str) -> Iterator[Any]:
-    """A function opening ``path`` (e.g. ``/static/review.html?...``) of the real-samples server in a
+    """A function opening ``path`` (e.g. ``/plugins/retrieval_review/review.html?...``) of the real-samples server in a
     new browser context: returns the page (not waited on)."""
     contexts: list[Any] = []
     base = real_viewer_url.removesuffix("/viewer/")

@@ -10,7 +10,7 @@ import pytest
 
 pytestmark = pytest.mark.browser
 
-PAGE = "/static/review.html?folder=oxford_robotcar/odoviz_robotcar_embeddings"
+PAGE = "/plugins/retrieval_review/review.html?folder=oxford_robotcar/odoviz_robotcar_embeddings"
 YELLOW, BLUE = "rgb(255, 204, 0)", "rgb(51, 153, 255)"
 
 
@@ -95,7 +95,7 @@ def test_demo_example_shows_real_pictures(browser: Any, viewer_url: str) -> None
     try:
         page = context.new_page()
         page.set_default_timeout(20_000)
-        page.goto(viewer_url.removesuffix("/viewer/") + "/static/review.html")
+        page.goto(viewer_url.removesuffix("/viewer/") + "/plugins/retrieval_review/review.html")
         page.locator("#anchors tbody tr").nth(39).wait_for()  # 8 places x 5 slots
         page.wait_for_function("document.getElementById('anchor-img').dataset.placeholder === '0'")
         assert page.locator("#epoch-label").text_content() == "10"

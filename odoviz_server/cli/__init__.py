@@ -1,0 +1,1 @@
+"""The ``odoviz`` command line."""

@@ -1,0 +1,1 @@
+"""Curation cores: adaptive sampling, correspondences, location classes, export records."""

@@ -1,0 +1,1 @@
+"""File reading and writing helpers: text tables, .npy files, atomic writes, folder searches."""

@@ -1,0 +1,1 @@
+"""The trajectory model: poses, frames, rotations, interpolation, parsers' base class, the store."""

@@ -1,0 +1,69 @@
+"""Poses at image timestamps, interpolated between the two neighbouring INS/GPS records (docs/methods.md §1).
+
+Linear in position (and GPS), spherical (slerp) in orientation, wrap-safe in heading. The original
+JavaScript took the *next* record and the RobotCar SDK's integer division returned the *lower* one;
+both are inaccuracies this module avoids. Query times outside the records' span are not extrapolated:
+they take the nearest record's values and are flagged ``in_span = False``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from odoviz_server.errors import OdovizError
+from odoviz_server.model.geo import heading_difference_deg
+from odoviz_server.model.rotations import slerp
+
+
+@dataclass(frozen=True)
+class Bracket:
+    """For each query time, the records around it: ``lower`` (Q,) index, ``fraction`` (Q,) in [0, 1],
+    ``in_span`` (Q,) bool. ``value = rec[lower] + fraction * (rec[lower + 1] - rec[lower])``."""
+
+    lower: np.ndarray
+    fraction: np.ndarray
+    in_span: np.ndarray
+
+
+def bracket(record_times: np.ndarray, query_times: np.ndarray) -> Bracket:
+    """Locate ``query_times`` (Q,) among strictly increasing ``record_times`` (R,), R >= 1.
+
+    Integer (µs) inputs stay exact: differences are taken in int64 before converting to float.
+    """
+    rec = np.asarray(record_times)
+    qry = np.asarray(query_times)
+    if len(rec) == 0:
+        raise OdovizError("cannot interpolate: no records")
+    in_span = (qry >= rec[0]) & (qry <= rec[-1])
+    if len(rec) == 1:
+        return Bracket(np.zeros(len(qry), np.int64), np.zeros(len(qry)), in_span)
+    upper = np.clip(np.searchsorted(rec, qry, side="right"), 1, len(rec) - 1)
+    lower = upper - 1
+    span = (rec[upper] - rec[lower]).astype(np.float64)
+    frac = (qry - rec[lower]).astype(np.float64) / span
+    return Bracket(lower.astype(np.int64), np.clip(frac, 0.0, 1.0), in_span)
+
+
+def lerp(values: np.ndarray, b: Bracket) -> np.ndarray:
+    """Linear interpolation of (R, ...) ``values`` at the bracketed query times."""
+    v = np.asarray(values, np.float64)
+    lo = v[b.lower]
+    hi = v[np.minimum(b.lower + 1, len(v) - 1)]
+    f = b.fraction.reshape((-1,) + (1,) * (v.ndim - 1))
+    return lo + f * (hi - lo)
+
+
+def slerp_at(wxyz: np.ndarray, b: Bracket) -> np.ndarray:
+    """Slerp of (R, 4) unit quaternions at the bracketed query times."""
+    q = np.asarray(wxyz, np.float64)
+    return slerp(q[b.lower], q[np.minimum(b.lower + 1, len(q) - 1)], b.fraction)
+
+
+def heading_at(headings_deg: np.ndarray, b: Bracket) -> np.ndarray:
+    """Wrap-safe interpolation of (R,) headings in degrees: 350° and 10° meet at 0°, not 180°."""
+    h = np.asarray(headings_deg, np.float64)
+    lo = h[b.lower]
+    hi = h[np.minimum(b.lower + 1, len(h) - 1)]
+    return np.mod(lo + b.fraction * heading_difference_deg(lo, hi), 360.0)

@@ -1,0 +1,222 @@
+"""The parser interface: one subclass per dataset format, one file each under ``parsers/``.
+
+A parser declares what it reads (name, description, path keywords, a content sniffer), its
+defaults (conf, view offsets, sampling), and turns a file into a :class:`Trajectory`. It is
+registered through the plugin mechanism (see ``registry.py`` and ``docs/parsers.md``).
+
+Every file a parser reads, the one it was given and each companion it finds beside it, is opened
+through ``self.files`` (a :class:`~odoviz_server.io.confined.ConfinedFiles` the store hands it), so a
+symlink planted as a companion cannot make it read outside the data root.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+from odoviz_server.errors import ConfError
+from odoviz_server.io.confined import UNCONFINED, ConfinedFiles
+from odoviz_server.model.thresholds import threshold_to_json
+from odoviz_server.model.trajectory import Trajectory
+
+#: Progress callback: fraction done in [0, 1] and a short message.
+Progress = Callable[[float, str], None]
+
+
+def no_progress(fraction: float, message: str) -> None:
+    """A progress callback that ignores its arguments."""
+
+
+@dataclass(frozen=True)
+class Offsets:
+    """How the viewer places a dataset's frame by default (docs/methods.md §5).
+
+    Attributes:
+        position_m: (x, y, z) translation added after rotation, metres.
+        rotation_deg: (x, y, z) rotations about the axes, degrees (multiples of 45 in the GUI).
+        invert_position / invert_rotation: per-axis sign flips of the position / rotation values.
+        swap_position / swap_rotation: a pair of axes to exchange, e.g. ``("y", "z")``, or None.
+        scale: uniform scale.
+    """
+
+    position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    invert_position: tuple[bool, bool, bool] = (False, False, False)
+    invert_rotation: tuple[bool, bool, bool] = (False, False, False)
+    swap_position: tuple[str, str] | None = None
+    swap_rotation: tuple[str, str] | None = None
+    scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class SamplingDefaults:
+    """Adaptive sampling thresholds (docs/methods.md §2): every ``every_m`` metres or ``every_deg`` degrees
+    of accumulated heading change (``math.inf`` = uniform distance sampling)."""
+
+    every_m: float
+    every_deg: float = math.inf
+
+    def to_dict(self) -> dict[str, float | None]:
+        # JSON has no infinity: None stands for "never by heading".
+        return {"every_m": self.every_m, "every_deg": threshold_to_json(self.every_deg)}
+
+
+@dataclass(frozen=True)
+class ParserInfo:
+    """What the API and CLI show about a parser."""
+
+    name: str
+    version: str
+    description: str
+    dataset: str
+    path_keywords: tuple[str, ...]
+    file_patterns: tuple[str, ...]
+    cameras: tuple[str, ...]
+    default_conf: dict[str, Any] = field(default_factory=dict)
+    default_offsets: dict[str, Any] = field(default_factory=dict)
+    default_sampling: dict[str, float | None] = field(default_factory=dict)
+    plugin: str = ""
+
+
+class Parser(ABC):
+    """Base class of dataset parsers. Subclasses set the class attributes and implement
+    :meth:`sniff`, :meth:`load` and :meth:`image_path`. Parsers are stateless: one instance may
+    serve many requests at once.
+
+    Args:
+        files: the opener every file must be read through (``self.files``). The store sets it on
+            each instance it builds (confined to the data root, or for the CLI to the named file's
+            :meth:`companion_folder`); a parser built without one reads anywhere, which is only
+            for scripts and tests that call :meth:`load` directly.
+    """
+
+    #: The opener of this instance (see the class docstring and docs/parsers.md, "Opening files").
+    files: ConfinedFiles = UNCONFINED
+
+    #: Unique registry name, e.g. ``"kitti"``. Lower case, no spaces.
+    name: ClassVar[str]
+    #: Bump when the output of :meth:`load` changes: it is part of the cache key.
+    version: ClassVar[str] = "1"
+    #: One line for humans.
+    description: ClassVar[str]
+    #: Dataset name shown to users.
+    dataset: ClassVar[str]
+    #: Lower-case words in a path that suggest this parser, e.g. ``("kitti",)``.
+    path_keywords: ClassVar[tuple[str, ...]] = ()
+    #: Glob patterns of the file names this parser opens, e.g. ``("ins.csv",)``.
+    file_patterns: ClassVar[tuple[str, ...]] = ()
+    #: Camera variants a pose may have an image for, e.g. ``("stereo_centre",)``.
+    cameras: ClassVar[tuple[str, ...]] = ()
+    #: Recognised conf keys with their default values; the types of the defaults are enforced.
+    default_conf: ClassVar[Mapping[str, Any]] = {}
+    default_offsets: ClassVar[Offsets] = Offsets()
+    default_sampling: ClassVar[SamplingDefaults] = SamplingDefaults(every_m=10.0)
+    #: The two position axes spanning the ground plane (distances ignore the third): x-y for ENU
+    #: frames, x-z for KITTI's camera frame.
+    ground_axes: ClassVar[tuple[int, int]] = (0, 1)
+
+    def __init__(self, files: ConfinedFiles | None = None) -> None:
+        if files is not None:
+            self.files = files
+
+    @classmethod
+    @abstractmethod
+    def sniff(cls, path: Path, head: str) -> float:
+        """How confident (0 = not mine, 1 = certainly mine) that ``path`` is this format.
+
+        Args:
+            path: the file.
+            head: its first few kilobytes decoded as text (errors replaced); may be cut mid-line.
+        """
+
+    @abstractmethod
+    def load(self, path: Path, conf: Mapping[str, Any], progress: Progress = no_progress) -> Trajectory:
+        """Parse ``path`` (already confined to the data root) with a validated ``conf``.
+
+        Read ``path`` and every companion through ``self.files`` (``read_text_bytes``, ``read_text``,
+        ``open_bytes``, ``is_file`` ...), never with ``open()``.
+
+        Raises:
+            ParseError: naming the file, line and reason for anything malformed.
+            PathError: from ``self.files``, for a companion that leads outside the data root.
+        """
+
+    @classmethod
+    def companions(cls, path: Path, conf: Mapping[str, Any]) -> Sequence[Path]:
+        """Other files or folders whose state changes what :meth:`load` returns for ``path``
+        (e.g. RobotCar's ``stereo.timestamps`` or image folder, KITTI's ``times.txt``), listed
+        whether they exist or not. The cache key covers their existence, size and mtime, so
+        adding, changing or removing one of them is noticed."""
+        return ()
+
+    @classmethod
+    def companion_folder(cls, path: Path) -> Path:
+        """The folder holding every file :meth:`load` reads for ``path``: the confinement when no data
+        root applies (the CLI on a file the user named). Default: the file's own folder; a format whose
+        companions sit in a sibling folder (KITTI's ``sequences/`` beside ``poses/``) names their parent."""
+        return Path(path).parent
+
+    def image_path(self, trajectory: Trajectory, index: int, camera: str) -> Path | None:
+        """Absolute path where the image of pose ``index`` (0-based position in ``trajectory``) for
+        ``camera`` lives, or None when the pose has no image for it. The file may not exist."""
+        names = trajectory.images.get(camera)
+        if names is None or not names[index]:
+            return None
+        root = self.image_root(trajectory, camera)
+        return None if root is None else root / str(names[index])
+
+    def image_root(self, trajectory: Trajectory, camera: str) -> Path | None:
+        """Folder that image names of ``camera`` are relative to; used by the default :meth:`image_path`."""
+        return None
+
+    @classmethod
+    def raw_image_bayer(cls, parts: Sequence[str]) -> str | None:
+        """The Bayer pattern (e.g. ``"GBRG"``) when the image at a data-root path (its ``parts``,
+        e.g. ``("robotcar", "run", "stereo", "centre", "1.png")``) is a raw mosaic of this format,
+        else None. ``GET /api/images/...`` asks every parser, so any image of the data root is
+        demosaiced without the API knowing a format."""
+        return None
+
+    @classmethod
+    def resolve_conf(cls, conf: Mapping[str, Any] | None) -> dict[str, Any]:
+        """``default_conf`` updated with ``conf``; unknown keys and wrong types raise ConfError."""
+        merged = dict(cls.default_conf)
+        for key, value in (conf or {}).items():
+            if key not in cls.default_conf:
+                known = ", ".join(sorted(cls.default_conf)) or "none"
+                raise ConfError(f"parser {cls.name!r}: unknown conf key {key!r} (known: {known})")
+            merged[key] = _coerce(cls.name, key, cls.default_conf[key], value)
+        return merged
+
+    @classmethod
+    def info(cls, plugin: str = "") -> ParserInfo:
+        return ParserInfo(
+            name=cls.name, version=cls.version, description=cls.description, dataset=cls.dataset,
+            path_keywords=tuple(cls.path_keywords), file_patterns=tuple(cls.file_patterns),
+            cameras=tuple(cls.cameras), default_conf=dict(cls.default_conf),
+            default_offsets=asdict(cls.default_offsets), default_sampling=cls.default_sampling.to_dict(),
+            plugin=plugin,
+        )
+
+
+def _coerce(parser: str, key: str, default: Any, value: Any) -> Any:
+    """``value`` checked against the type of ``default`` (ints are accepted for floats)."""
+    if default is None or value is None and default is None:
+        return value
+    kind = type(default)
+    if kind is bool:
+        ok = isinstance(value, bool)
+    elif kind is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+        value = float(value) if ok else value
+    elif kind is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, kind)
+    if not ok:
+        raise ConfError(f"parser {parser!r}: conf key {key!r} must be {kind.__name__}, got {value!r}")
+    return value

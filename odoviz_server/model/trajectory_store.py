@@ -1,0 +1,426 @@
+"""Loading trajectories once: an in-memory LRU in front of an on-disk cache in front of the parsers.
+
+A loaded trajectory is identified by a key over what determines its content: the file's real path,
+size and modification time, the parser's name and version, and the resolved conf. The same key names
+its disk cache entry, so a restarted server (or the CLI) finds what an earlier one parsed.
+
+Disk entries are single uncompressed ``.npz`` files (``allow_pickle=False``: nothing in them can run
+code) holding every Trajectory array plus a JSON meta record; they are written to a temp file and
+renamed into place, so a reader never sees half an entry. An entry that cannot be read back exactly is
+deleted and the file parsed again. Concurrent opens of one key parse once: a per-key thread lock
+serialises threads of this process and an ``fcntl`` lock on ``<key>.lock`` serialises processes.
+
+Every parser the store builds gets the store's :class:`~odoviz_server.io.confined.ConfinedFiles` as
+``parser.files`` (confined to the data root; without one, to the named file's companion folder), so
+no file a parser reads can lie outside it, whoever wrote the parser.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import logging
+import os
+import struct
+import threading
+import zipfile
+import zlib
+from collections import OrderedDict
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from odoviz_server.errors import ConfError, NotFoundError, OdovizError, PathError
+from odoviz_server.io.atomic import atomic_file
+from odoviz_server.io.confined import UNCONFINED, ConfinedFiles
+from odoviz_server.model.parser_base import Parser, Progress, no_progress
+from odoviz_server.model.summary import summarize
+from odoviz_server.model.trajectory import PointCloud, Trajectory, TrajectoryMeta
+from odoviz_server.paths import relative_to_root
+from odoviz_server.registry import Registry
+
+try:  # POSIX; elsewhere only the in-process lock protects a key
+    import fcntl
+except ImportError:  # pragma: no cover - not on the platforms we run on
+    fcntl = None  # type: ignore[assignment]
+
+log = logging.getLogger(__name__)
+
+#: Bump when the layout of cache entries changes; older entries are then rebuilt.
+CACHE_FORMAT = 1
+META_ENTRY = "__meta__"
+_NPY_HEADER_MAX = 1 << 16  # numpy keeps .npy headers far below this
+#: Trajectory arrays stored under their own names; None-able ones are simply absent when None.
+ARRAY_FIELDS = ("timestamps_s", "positions_xyz_m", "timestamps_us", "orientations_wxyz", "headings_deg",
+                "gps_lla", "valid", "indices")
+
+
+@dataclass(frozen=True, eq=False)
+class LoadedTrajectory:
+    """A trajectory the store has loaded, shared read-only by every client.
+
+    Attributes:
+        id: stable key (16 hex digits) of file identity, parser and conf; also the cache entry name.
+        path: the file as it was opened (absolute).
+        parser: the Parser class that read it.
+        conf: the resolved conf (defaults filled in).
+        trajectory: the poses.
+        summary: :func:`summarize` plus ``"id"`` and ``"path"`` (relative to the data root if inside it).
+        from_cache: True when no parser ran for this answer (memory or disk cache).
+        files: the opener its parser read through (image paths are checked against it too).
+    """
+
+    id: str
+    path: Path
+    parser: type[Parser]
+    conf: dict[str, Any]
+    trajectory: Trajectory
+    summary: dict[str, Any]
+    from_cache: bool
+    files: ConfinedFiles = field(default=UNCONFINED, compare=False)
+
+    def parser_instance(self) -> Parser:
+        """An instance of its parser reading through :attr:`files` (for ``image_path`` and the like)."""
+        return bind_parser(self.parser, self.files)
+
+
+@dataclass(frozen=True)
+class SourceStamp:
+    """What identifies a file's content cheaply: its real path, size (bytes) and mtime (ns)."""
+
+    realpath: str
+    size: int
+    mtime_ns: int
+
+
+def stamp(path: Path) -> SourceStamp:
+    """The :class:`SourceStamp` of ``path``; NotFoundError if missing, ConfError if not a file."""
+    real = os.path.realpath(path)
+    try:
+        st = os.stat(real)
+    except OSError:
+        raise NotFoundError(f"{Path(path).name}: no such file") from None
+    if not os.path.isfile(real):
+        raise ConfError(f"{Path(path).name}: not a regular file")
+    return SourceStamp(real, st.st_size, st.st_mtime_ns)
+
+
+def canonical_json(value: Any) -> str:
+    """Deterministic compact JSON (sorted keys) used inside cache keys."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
+
+
+def companion_stamps(path: Path, parser: type[Parser], conf: dict[str, Any],
+                     files: ConfinedFiles = UNCONFINED) -> list[list[Any]]:
+    """[path, size, mtime_ns] of each of the parser's companion files or folders of ``path``
+    (size and mtime None when absent), so that a sidecar added, changed or removed changes the key.
+    A companion ``files`` refuses is stamped ``"refused"`` (never stat'ed through its link): the
+    parser then fails on it, and nothing is cached."""
+    stamps: list[list[Any]] = []
+    for companion in parser.companions(path, conf):
+        try:
+            st = files.stat(companion)
+            stamps.append([str(companion), st.st_size, st.st_mtime_ns])
+        except PathError:
+            stamps.append([str(companion), "refused", None])
+        except (NotFoundError, OSError):
+            stamps.append([str(companion), None, None])
+    return stamps
+
+
+def bind_parser(parser: type[Parser], files: ConfinedFiles) -> Parser:
+    """An instance of ``parser`` that reads through ``files``. Set after construction, so a lab's
+    parser with its own ``__init__`` (taking no opener) gets it too."""
+    instance = parser()
+    instance.files = files
+    return instance
+
+
+def cache_key(source: SourceStamp, parser: type[Parser], conf: dict[str, Any],
+              companions: list[list[Any]] | None = None) -> str:
+    """First 16 hex digits of sha256 over file identity, parser name and version, canonical conf,
+    and the companion stamps (see :func:`companion_stamps`)."""
+    material = canonical_json([source.realpath, source.size, source.mtime_ns, parser.name, parser.version, conf,
+                               companions or []])
+    return hashlib.sha256(material.encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class _Record:
+    """How to get a known id back once the LRU has dropped it."""
+
+    path: Path
+    parser: str
+    conf: dict[str, Any]
+    summary: dict[str, Any]
+
+
+class TrajectoryStore:
+    """Loads trajectories through the registry's parsers, caching them in memory and on disk.
+
+    Args:
+        registry: where parsers are found (by name, or by :meth:`Registry.detect`).
+        cache_dir: folder of the disk cache (created if missing).
+        data_root: summaries name files relative to it, and every file a parser reads must lie in it
+            (``self.files``); None (the CLI): each load is confined to the named file's
+            ``Parser.companion_folder``.
+        memory_items: how many trajectories the in-memory LRU holds.
+
+    Attributes:
+        files: the data root's opener (None without a data root): plugins open files through it.
+    """
+
+    def __init__(self, registry: Registry, cache_dir: Path, *, data_root: Path | None = None,
+                 memory_items: int = 8) -> None:
+        self.registry = registry
+        self.cache_dir = Path(cache_dir)
+        self.cache_dir.mkdir(parents=True, exist_ok=True)
+        self.data_root = data_root
+        self.files = ConfinedFiles(data_root) if data_root is not None else None
+        self.memory_items = memory_items
+        self._lock = threading.Lock()  # guards the three dicts below
+        self._key_locks: dict[str, threading.Lock] = {}
+        self._memory: OrderedDict[str, LoadedTrajectory] = OrderedDict()
+        self._known: dict[str, _Record] = {}
+
+    # -- public ------------------------------------------------------------------------------
+    def open(self, path: Path, parser: str | None = None, conf: dict[str, Any] | None = None,
+             progress: Progress = no_progress) -> LoadedTrajectory:
+        """Load ``path`` (already confined to the data root) with parser ``parser`` (None: detect).
+
+        Raises:
+            PathError: ``path`` leads outside the data root, or the parser met a companion that does.
+            NotFoundError / ConfError: missing file, not a file, bad conf.
+            UnknownParserError: unknown parser name, or no parser recognises the file.
+            ParseError: from the parser; nothing is cached then.
+        """
+        path = Path(path)
+        if self.files is not None:
+            self.files.resolve(path)  # callers resolved it already; a second look costs one realpath
+        source = stamp(path)
+        # Detect on the path as the user named it: its folders (e.g. "kitti/poses") carry the keywords.
+        parser_cls = self.registry.parser(parser) if parser else self.registry.detect(path)
+        resolved = parser_cls.resolve_conf(conf)
+        files = self.files_for(path, parser_cls)
+        key = cache_key(source, parser_cls, resolved, companion_stamps(path, parser_cls, resolved, files))
+        hit = self._from_memory(key)
+        if hit is None:
+            with self._locked(key):
+                hit = self._from_memory(key)  # another thread may have loaded it while we waited
+                if hit is None:
+                    loaded = self._read_disk(key, path, parser_cls, resolved, files)
+                    if loaded is None:
+                        loaded = self._parse(key, path, parser_cls, resolved, progress, files)
+                    self._remember(loaded)
+                    return loaded
+        progress(1.0, "already loaded")
+        return hit
+
+    def get(self, traj_id: str) -> LoadedTrajectory:
+        """The trajectory loaded under ``traj_id``; NotFoundError if this store never loaded it."""
+        hit = self._from_memory(traj_id)
+        if hit is not None:
+            return hit
+        with self._lock:
+            record = self._known.get(traj_id)
+        if record is None:
+            raise NotFoundError(f"no loaded trajectory with id {traj_id!r}")
+        loaded = self.open(record.path, record.parser, record.conf)
+        if loaded.id != traj_id:
+            raise NotFoundError(f"trajectory {traj_id!r}: its file changed since it was loaded; load it again")
+        return loaded
+
+    def files_for(self, path: Path, parser: type[Parser]) -> ConfinedFiles:
+        """The opener a load of ``path`` by ``parser`` reads through: the data root's, or without one
+        ``path`` itself plus whatever lies in ``parser.companion_folder(path)`` (docs/decisions.md)."""
+        if self.files is not None:
+            return self.files
+        return ConfinedFiles.beside(path, parser.companion_folder(path))
+
+    def summaries(self) -> list[dict[str, Any]]:
+        """Summaries of every trajectory this store has loaded, oldest first."""
+        with self._lock:
+            return [dict(r.summary) for r in self._known.values()]
+
+    def entry_path(self, key: str) -> Path:
+        """The disk cache file of ``key``."""
+        return self.cache_dir / f"{key}.npz"
+
+    # -- memory --------------------------------------------------------------------------------
+    def _from_memory(self, key: str) -> LoadedTrajectory | None:
+        with self._lock:
+            loaded = self._memory.get(key)
+            if loaded is None:
+                return None
+            self._memory.move_to_end(key)
+        return loaded if loaded.from_cache else dataclasses.replace(loaded, from_cache=True)
+
+    def _remember(self, loaded: LoadedTrajectory) -> None:
+        with self._lock:
+            self._memory[loaded.id] = loaded
+            self._memory.move_to_end(loaded.id)
+            while len(self._memory) > self.memory_items:
+                self._memory.popitem(last=False)
+            self._known[loaded.id] = _Record(loaded.path, loaded.parser.name, loaded.conf, loaded.summary)
+
+    @contextmanager
+    def _locked(self, key: str) -> Iterator[None]:
+        """Hold the per-key thread lock, then the per-key file lock (other processes)."""
+        with self._lock:
+            lock = self._key_locks.setdefault(key, threading.Lock())
+        with lock, open(self.cache_dir / f"{key}.lock", "a+b") as handle:
+            if fcntl is not None:
+                fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                if fcntl is not None:
+                    fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
+
+    # -- parse -----------------------------------------------------------------------------------
+    def _parse(self, key: str, path: Path, parser_cls: type[Parser], conf: dict[str, Any],
+               progress: Progress, files: ConfinedFiles) -> LoadedTrajectory:
+        trajectory = bind_parser(parser_cls, files).load(path, conf, progress)
+        if not isinstance(trajectory, Trajectory):
+            raise OdovizError(f"parser {parser_cls.name!r} returned {type(trajectory).__name__}, not a Trajectory")
+        # Through JSON once, so a fresh summary is exactly what a cached one reads back (lists, not tuples).
+        summary = json.loads(json.dumps(summarize(trajectory, parser_cls), default=_plain))
+        try:
+            write_entry(self.entry_path(key), key, trajectory, summary)
+        except OSError as e:  # a full or read-only disk must not stop the server from answering
+            log.warning("could not write cache entry %s: %s", key, e)
+        return self._loaded(key, path, parser_cls, conf, trajectory, summary, False, files)
+
+    def _read_disk(self, key: str, path: Path, parser_cls: type[Parser],
+                   conf: dict[str, Any], files: ConfinedFiles) -> LoadedTrajectory | None:
+        entry = self.entry_path(key)
+        if not entry.exists():
+            return None
+        try:
+            trajectory, summary = read_entry(entry, key)
+        except Exception as e:  # any unreadable entry is rebuilt, never served
+            log.warning("cache entry %s is unreadable (%s: %s); parsing again", entry.name, type(e).__name__, e)
+            entry.unlink(missing_ok=True)
+            return None
+        return self._loaded(key, path, parser_cls, conf, trajectory, summary, True, files)
+
+    def _loaded(self, key: str, path: Path, parser_cls: type[Parser], conf: dict[str, Any],
+                trajectory: Trajectory, summary: dict[str, Any], from_cache: bool,
+                files: ConfinedFiles) -> LoadedTrajectory:
+        summary = {"id": key, "path": self._shown(path), **summary,
+                   "source_files": [self._shown(Path(f)) if Path(f).is_absolute() else f
+                                    for f in summary.get("source_files", [])]}
+        return LoadedTrajectory(id=key, path=path, parser=parser_cls, conf=conf, trajectory=trajectory,
+                                summary=summary, from_cache=from_cache, files=files)
+
+    def _shown(self, path: Path) -> str:
+        """``path`` as answers show it: relative to the data root, never revealing server folders."""
+        return relative_to_root(self.data_root, path) if self.data_root is not None else path.name
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars and arrays in a summary as plain Python values."""
+    if isinstance(value, np.generic | np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON-able: {type(value).__name__}")
+
+
+# -- disk format ---------------------------------------------------------------------------------
+
+def write_entry(target: Path, key: str, trajectory: Trajectory, summary: dict[str, Any]) -> None:
+    """Write ``trajectory`` (every field) and its ``summary`` to ``target`` atomically."""
+    arrays, meta = _to_arrays(trajectory)
+    meta.update(format=CACHE_FORMAT, key=key, summary=summary)
+    arrays[META_ENTRY] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    with atomic_file(target, fsync=True) as f:
+        np.savez(f, allow_pickle=False, **arrays)
+
+
+def read_entry(source: Path, key: str) -> tuple[Trajectory, dict[str, Any]]:
+    """The trajectory and summary stored in ``source``; raises on anything unexpected."""
+    with open(source, "rb") as f:
+        blob = f.read()
+    arrays = read_npz(blob)
+    meta = json.loads(arrays.pop(META_ENTRY).tobytes().decode())
+    if meta.get("format") != CACHE_FORMAT or meta.get("key") != key:
+        raise OdovizError(f"cache entry {source.name} has format {meta.get('format')} for key {meta.get('key')}")
+    return _from_arrays(arrays, meta), meta["summary"]
+
+
+def read_npz(blob: bytes) -> dict[str, np.ndarray]:
+    """The arrays of an uncompressed ``.npz`` held in ``blob``, as read-only views into it (no copies).
+
+    ``np.load`` copies every member through zipfile in small chunks, checking a CRC on the way; this
+    reads the same format (never object arrays: the equivalent of ``allow_pickle=False``) about 3x
+    faster. Truncation and garbage fail: the zip directory, the ``.npy`` headers and the array
+    sizes must all fit the blob, and each member's CRC-32 must match (one pass of zlib over the
+    bytes, so a flipped bit on disk is rebuilt rather than served).
+    """
+    arrays: dict[str, np.ndarray] = {}
+    with zipfile.ZipFile(io.BytesIO(blob)) as archive:
+        for info in archive.infolist():
+            if info.compress_type != zipfile.ZIP_STORED or not info.filename.endswith(".npy"):
+                raise OdovizError(f"unexpected member {info.filename!r} in cache entry")
+            if blob[info.header_offset:info.header_offset + 4] != b"PK\x03\x04":
+                raise OdovizError(f"member {info.filename!r}: bad local header")
+            name_len, extra_len = struct.unpack_from("<HH", blob, info.header_offset + 26)
+            start = info.header_offset + 30 + name_len + extra_len
+            if zlib.crc32(memoryview(blob)[start:start + info.file_size]) != info.CRC:
+                raise OdovizError(f"member {info.filename!r}: CRC mismatch")
+            arrays[info.filename[:-4]] = _npy_view(blob, start, info.file_size)
+    return arrays
+
+
+def _npy_view(blob: bytes, start: int, size: int) -> np.ndarray:
+    """The ``.npy`` array stored in ``blob[start:start + size]``, as a read-only view."""
+    head = io.BytesIO(blob[start:start + min(size, _NPY_HEADER_MAX)])
+    version = np.lib.format.read_magic(head)
+    reader = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, fortran, dtype = reader(head)
+    if dtype.hasobject:
+        raise OdovizError("object arrays are not allowed in cache entries")
+    count = int(np.prod(shape, dtype=np.int64))
+    offset = start + head.tell()
+    if offset + count * dtype.itemsize > start + size:
+        raise OdovizError("array data runs past the end of its member")
+    flat = np.frombuffer(blob, dtype=dtype, count=count, offset=offset)
+    return flat.reshape(shape, order="F" if fortran else "C")
+
+
+def _to_arrays(t: Trajectory) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Every array of ``t`` under a zip-safe name, and the JSON meta that rebuilds the rest."""
+    arrays = {name: getattr(t, name) for name in ARRAY_FIELDS if getattr(t, name) is not None}
+    cameras = list(t.images)
+    # Camera names may hold any character; entries are numbered and the names kept in the meta.
+    arrays.update({f"image_{i}": t.images[cam] for i, cam in enumerate(cameras)})
+    if t.point_cloud is not None:
+        arrays["point_cloud_xyz_m"] = t.point_cloud.xyz_m
+        arrays["point_cloud_rgb"] = t.point_cloud.rgb
+    return arrays, {"meta": t.meta.to_dict(), "cameras": cameras, "n": len(t)}
+
+
+def _from_arrays(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Trajectory:
+    """Inverse of :func:`_to_arrays`; the Trajectory constructor re-validates every shape."""
+    m = meta["meta"]
+    origin = m.get("origin_lla")
+    traj_meta = TrajectoryMeta(**{**m, "source_files": tuple(m["source_files"]), "notes": tuple(m["notes"]),
+                                  "origin_lla": tuple(origin) if origin is not None else None})
+    cloud = None
+    if "point_cloud_xyz_m" in arrays:
+        cloud = PointCloud(xyz_m=arrays["point_cloud_xyz_m"], rgb=arrays["point_cloud_rgb"])
+    images = {cam: arrays[f"image_{i}"] for i, cam in enumerate(meta["cameras"])}
+    fields = {name: arrays.get(name) for name in ARRAY_FIELDS}
+    trajectory = Trajectory(meta=traj_meta, images=images, point_cloud=cloud, **fields)  # type: ignore[arg-type]
+    if len(trajectory) != meta["n"]:
+        raise OdovizError(f"cache entry holds {len(trajectory)} poses, its meta says {meta['n']}")
+    return trajectory
+
+
+__all__ = ["LoadedTrajectory", "SourceStamp", "TrajectoryStore", "bind_parser", "cache_key", "read_entry", "stamp",
+           "write_entry"]

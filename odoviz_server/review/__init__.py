@@ -1,0 +1,1 @@
+"""Retrieval review cores: descriptor and retrieval readers, exact top-k, metrics, the service."""

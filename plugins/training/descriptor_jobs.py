@@ -1,0 +1,74 @@
+"""The ``train_descriptor`` and ``embed`` job kinds: thin shells over ``odoviz_server.training``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from odoviz_server.jobs.kinds import InputSpec, JobCancelled, JobKind, Reporter
+from odoviz_server.training import TRAIN_EXTRA
+from odoviz_server.training.params import EmbedParams, TrainDescriptorParams
+
+#: Most traversals besides the reference a train_descriptor job takes (inputs other, other_2, ...).
+MAX_OTHERS = 5
+
+
+def _other_inputs() -> tuple[InputSpec, ...]:
+    first = InputSpec("other", "another traversal of the same route (trajectory file)", type="file")
+    more = tuple(InputSpec(f"other_{k}", "one more traversal (trajectory file)", required=False, type="file")
+                 for k in range(2, MAX_OTHERS + 1))
+    return (first, *more)
+
+
+class TrainDescriptorKind(JobKind):
+    """Triplet training of a place descriptor on location classes of a reference and other traversals."""
+
+    name = "train_descriptor"
+    description = ("train a place descriptor (thesis ch. 4: ResNet + conv blocks, online triplet batches) "
+                   "on location classes; writes the review's distances_<step>.npz + data.json")
+    params_model = TrainDescriptorParams
+    requires_extra = TRAIN_EXTRA
+    inputs = (
+        InputSpec("reference", "the reference traversal (trajectory file)", type="file"),
+        *_other_inputs(),
+        InputSpec("weights", "backbone weights (.pt/.pth state dict) to start from", required=False, type="file"),
+    )
+
+    def run(self, params: TrainDescriptorParams, inputs: dict[str, Path], workdir: Path,
+            reporter: Reporter) -> dict[str, Any]:
+        from odoviz_server.training.descriptor_job import TrainingCancelled, run_training
+
+        others = [inputs[s.name] for s in self.inputs if s.name.startswith("other") and s.name in inputs]
+        try:
+            return run_training(params, inputs["reference"], others, inputs.get("weights"), workdir,
+                                reporter.env.data_root, reporter.env.state_dir, reporter.env.registry(),
+                                progress=reporter.progress, log=reporter.log, cancelled=reporter.cancelled)
+        except TrainingCancelled as e:
+            raise JobCancelled(e.message) from None
+
+
+class EmbedKind(JobKind):
+    """A trained descriptor model over a trajectory's (sampled) images -> a descriptor file."""
+
+    name = "embed"
+    description = ("descriptors of a trajectory's sampled images with a trained model; writes descriptors.npz "
+                   "(descriptors, paths, positions) for htmap 'precomputed' and the descriptor review")
+    params_model = EmbedParams
+    requires_extra = TRAIN_EXTRA
+    inputs = (
+        InputSpec("trajectory", "the trajectory file, relative to the data root", type="file"),
+        InputSpec("model", "a model file (model.pt of a train_descriptor result), instead of model_job",
+                  required=False, type="file"),
+    )
+
+    def run(self, params: EmbedParams, inputs: dict[str, Path], workdir: Path,
+            reporter: Reporter) -> dict[str, Any]:
+        from odoviz_server.training.descriptor_job import TrainingCancelled
+        from odoviz_server.training.embed_job import run_embed
+
+        try:
+            return run_embed(params, inputs["trajectory"], inputs.get("model"), workdir, reporter.env.data_root,
+                             reporter.env.state_dir, reporter.env.registry(), progress=reporter.progress,
+                             log=reporter.log, cancelled=reporter.cancelled)
+        except TrainingCancelled as e:
+            raise JobCancelled(e.message) from None
