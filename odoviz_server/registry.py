@@ -282,7 +282,8 @@ def _check_takes_one_argument(plugin: str, factory: Callable[..., Any]) -> None:
         signature.bind(object())
     except TypeError:
         name = getattr(factory, "__qualname__", repr(factory))
-        raise PluginError(f"plugin {plugin!r}: add_viewer_panel: the factory {name}{signature} must take one "
+        params = ", ".join(signature.parameters)
+        raise PluginError(f"plugin {plugin!r}: add_viewer_panel: the factory {name}({params}) must take one "
                           "argument, the tab's PanelContext") from None
 
 

@@ -87,10 +87,10 @@ def test_the_hook_checks_its_argument() -> None:
     with pytest.raises(PluginError, match=r"plugin 'mine': add_viewer_panel needs a callable factory\(context\) "
                                           r"-> ViewerPanel, got 42 \(int\)"):
         registry.add_viewer_panel(42)  # type: ignore[arg-type]
-    with pytest.raises(PluginError, match=r"plugin 'mine': add_viewer_panel: the factory <lambda>\(\) must take one "
+    with pytest.raises(PluginError, match=r"plugin 'mine': add_viewer_panel: the factory .*<lambda>\(\) must take one "
                                           "argument, the tab's PanelContext"):
         registry.add_viewer_panel(lambda: None)  # type: ignore[arg-type,misc]
-    with pytest.raises(PluginError, match=r"factory TwoArguments\(context.*, extra.*\) must take one"):
+    with pytest.raises(PluginError, match=r"factory TwoArguments\(context, extra\) must take one"):
         registry.add_viewer_panel(TwoArguments)  # type: ignore[arg-type]
     with pytest.raises(PluginError, match="class NoClose lacks the ViewerPanel method[(]s[)] close"):
         registry.add_viewer_panel(NoClose)  # type: ignore[arg-type]

@@ -118,7 +118,9 @@ def test_proxy_forwards_the_subprotocol_and_frames(served: tuple[Any, str]) -> N
         async with websockets.connect(f"ws://{host}/viewer", subprotocols=[websockets.Subprotocol(SUBPROTOCOL)],
                                       max_size=None) as ws:
             await hello(ws)
-            return ws.subprotocol, await read_until(ws, b"Loaded: none")
+            # Wait for the Sampling folder, built after Data and Time on z: how viser splits the GUI
+            # into frames depends on timing.
+            return ws.subprotocol, await read_until(ws, b"Every deg")
 
     subprotocol, frames = asyncio.run(talk())
     assert subprotocol == SUBPROTOCOL

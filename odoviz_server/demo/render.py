@@ -89,7 +89,6 @@ SNOW = Condition("snow", sky_top=(175, 178, 185), sky_horizon=(215, 217, 222), g
 OVERCAST = Condition("overcast", sky_top=(150, 160, 175), sky_horizon=(200, 205, 212), ground=(95, 110, 80),
                      road=(120, 118, 115), light=(0.3, 0.3, 0.9), ambient=0.62, diffuse=0.35,
                      saturation=0.85, fog=(195, 200, 208), fog_m=300.0)
-CONDITIONS = {c.name: c for c in (DAY, DUSK, SNOW, OVERCAST)}
 
 
 # -- per world / condition precomputation ----------------------------------------------------------

@@ -94,12 +94,11 @@ OXFORD_NODES = np.array([
     [-120, -60], [0, 0], [150, 0], [420, 10], [430, 300], [160, 310],   # S A E B C D
     [720, -20], [760, -380], [1100, -420], [1180, -150], [1400, -120],  # F G H I J
 ], np.float64)
+#: The route's node order; positions 2-3 and 6-7 are the same stretch, driven twice (the revisit).
 OXFORD_ORDER = [0, 1, 2, 3, 4, 5, 2, 3, 6, 7, 8, 9, 10]
 OXFORD_RADII = [30.0, 14.0, 7.0, 7.0, 7.0, 7.0, 30.0, 9.0, 10.0, 8.0, 12.0]
 #: Index into OXFORD_ORDER of the junction where the car stops (E, reached from D).
 OXFORD_STOP_VISIT = 6
-#: Indices into OXFORD_ORDER bounding the stretch driven twice (E→B) on its first and second visit.
-OXFORD_REVISIT = ((2, 3), (6, 7))
 
 
 def oxford_scene(rng: np.random.Generator) -> Scene:

@@ -111,7 +111,7 @@ class ConfinedFiles:
         if not self._lexically_inside(path):
             raise PathError(f"{self.shown(path)!r} lies outside {self.label}")
         real = _realpath(path, self.shown(path))
-        if not self._real_inside(real):
+        if not real.is_relative_to(self._real_root):
             raise PathError(f"{self.shown(path)!r} leads outside {self.label} (a symlink to a file outside it)")
         return real
 

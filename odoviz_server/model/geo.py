@@ -78,11 +78,6 @@ def heading_difference_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return (np.asarray(b, np.float64) - np.asarray(a, np.float64) + 180.0) % 360.0 - 180.0
 
 
-def wrap_heading_deg(h: np.ndarray) -> np.ndarray:
-    """Headings wrapped into [0, 360)."""
-    return np.mod(np.asarray(h, np.float64), 360.0)
-
-
 def step_lengths_m(positions_xyz_m: np.ndarray | None = None, gps_lla: np.ndarray | None = None,
                    ground_axes: tuple[int, int] = (0, 1)) -> np.ndarray:
     """(N-1,) distances between consecutive poses, ignoring altitude.

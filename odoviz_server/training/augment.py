@@ -62,7 +62,9 @@ def augment(image: np.ndarray, size: tuple[int, int], settings: Augment, rng: np
     theta = math.radians(rng.uniform(-settings.rotation_deg, settings.rotation_deg))
     zoom = rng.uniform(0.0, settings.zoom)
     shift_x, shift_y = rng.uniform(-1.0, 1.0, size=2)
-    scale = inscribed_scale(w, h, theta)
+    # Two pixels inside the exact bound, so bilinear sampling at the window's corners never reaches
+    # past the image's edge pixels.
+    scale = inscribed_scale(w, h, theta) * (1 - 4 / min(w, h))
     win_w, win_h = scale * w / (1 + zoom), scale * h / (1 + zoom)
     # Room to move: the window stays inside the inscribed rectangle (of size scale·W × scale·H).
     room_x = min(settings.translate * w, (scale * w - win_w) / 2)

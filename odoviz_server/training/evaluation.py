@@ -60,7 +60,8 @@ def write_image_index(folder: Path, eval_set: EvalSet, data_root: Path, info: di
     """``folder/data.json``: class label -> image paths (relative to the data root), plus ``info``."""
     data: dict[str, Any] = {}
     for c, item in zip(eval_set.labels.tolist(), eval_set.items, strict=True):
-        data.setdefault(str(c), []).append(export_path(item.image, data_root))
+        image = Path(item.image or "")  # the curation's paths are relative to the data root already
+        data.setdefault(str(c), []).append(export_path(image if image.is_absolute() else data_root / image, data_root))
     data["info"] = info
     write_atomic(folder / "data.json", (json.dumps(data, indent=1) + "\n").encode())
 

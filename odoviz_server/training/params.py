@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 Backbone = Literal["resnet50", "resnet18", "tiny"]
 LossName = Literal["batch_all", "batch_hard", "custom"]
@@ -72,12 +72,6 @@ class TrainDescriptorParams(ModelParams):
     device: DeviceName = Field(default="auto", description="auto: CUDA when present, else the CPU")
     workers: int = Field(default=0, ge=0, le=32, description="image decoding threads (0: in the training loop)")
     resume_from: str | None = Field(default=None, description="id of an earlier train_descriptor job to continue")
-
-    @model_validator(mode="after")
-    def _check(self) -> TrainDescriptorParams:
-        if self.test_fraction + (1 - self.test_fraction) * self.val_fraction >= 1:
-            raise ValueError("test_fraction and val_fraction leave no classes for training")
-        return self
 
     def model_params(self) -> ModelParams:
         """The model's own parameters (what a checkpoint stores to rebuild it)."""

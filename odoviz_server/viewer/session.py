@@ -89,8 +89,6 @@ class Session:
         self._last_marker_pick = 0.0
         self.builtin_panels: dict[str, ViewerPanel] = {}
         self.plugin_panels: dict[str, ViewerPanel] = {}
-        client.scene.on_click()(self._scene_click)
-        self._warm_up = warm_up(client.scene)
         panels = self._panel_context()
         # The folders in the order the GUI shows them; each is a ViewerPanel of the same context.
         self.data = DataPanel(panels, sorted(context.registry.parsers))
@@ -100,6 +98,8 @@ class Session:
         self.offsets_panel = OffsetsPanel(panels)
         self.scene_panel = ScenePanel(panels)
         self.curation = CurationPanel(panels)
+        client.scene.on_click()(self._scene_click)
+        self._warm_up = warm_up(client.scene)
         self.animate = AnimatePanel(panels)
         self.plugin_panels = start_panels(context.registry.viewer_panels, panels)
         self.state_panel = StatePanel(panels)

@@ -33,6 +33,7 @@ from odoviz_server.htmap.service import (
     overlay_at,
     resolve_folder,
 )
+from odoviz_server.io.confined import ConfinedFiles
 from odoviz_server.model.thresholds import threshold_from_json
 from odoviz_server.paths import error_body, resolve_in_root
 from odoviz_server.plugins.htmap.run_folder import HTMapRun, offers_htmap, runner_of, whole
@@ -110,7 +111,7 @@ class HTMapPanel:
         try:
             folder = self._folder()
             if folder is not None:
-                options = tuple(str(s["inliers"]) for s in list_sets(folder) if s["loadable"]) or (NONE,)
+                options = tuple(str(s["inliers"]) for s in list_sets(folder, ConfinedFiles(self.context.data_root)) if s["loadable"]) or (NONE,)
         except OdovizError as e:
             self.status.content = f"HTMap: {self._message(e)}"
         self.result.options = options

@@ -25,6 +25,7 @@ from odoviz_server.htmap.service import (
     list_sets,
     resolve_folder,
 )
+from odoviz_server.io.confined import ConfinedFiles
 from odoviz_server.model.columns import to_json
 from odoviz_server.model.thresholds import threshold_to_json
 
@@ -51,7 +52,8 @@ class OverlayRequest(BaseModel):
 def results(settings: SettingsDep, folder: str = Query(description="data-root folder")) -> dict[str, Any]:
     """The result sets of ``folder``: ``{"folder", "sets": [{"inliers", "kinds", "loadable",
     "n_images", "loops_file"}]}``, ascending inliers N."""
-    return {"folder": folder, "sets": list_sets(resolve_folder(settings.data_root, folder))}
+    sets = list_sets(resolve_folder(settings.data_root, folder), ConfinedFiles(settings.data_root))
+    return {"folder": folder, "sets": sets}
 
 
 @router.get("/folders")

@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from odoviz_server.api.deps import MemoDep, SettingsDep, StoreDep
 from odoviz_server.errors import NotFoundError
+from odoviz_server.io.confined import ConfinedFiles
 from odoviz_server.model.trajectory_store import LoadedTrajectory, TrajectoryStore, stamp
 from odoviz_server.paths import resolve_in_root
 from odoviz_server.review import service as svc
@@ -71,7 +72,7 @@ def make_router(reviews: svc.ReviewStore) -> APIRouter:
     @router.get("/folder")
     def folder_info(settings: SettingsDep, memo: MemoDep, folder: str) -> dict[str, Any]:
         """A folder's epochs (number, file, B), whether it has data.json, the largest table K."""
-        return svc.folder_summary(settings.data_root, svc.load_folder(memo, _folder(settings.data_root, folder)))
+        return svc.folder_summary(settings.data_root, svc.load_folder(memo, _folder(settings.data_root, folder), ConfinedFiles(settings.data_root)))
 
     @router.get("/metrics")
     def metrics(settings: SettingsDep, memo: MemoDep, folder: str,
@@ -79,13 +80,13 @@ def make_router(reviews: svc.ReviewStore) -> APIRouter:
         """``metrics.epoch_metrics`` of every epoch of ``folder`` (memoised by file stamps)."""
         path = _folder(settings.data_root, folder)
         return {"folder": folder, "k_max": k_max, "keep_twins": keep_twins,
-                "epochs": svc.folder_metrics(memo, path, k_max, keep_twins)}
+                "epochs": svc.folder_metrics(memo, path, k_max, keep_twins, ConfinedFiles(settings.data_root))}
 
     @router.get("/table")
     def table(settings: SettingsDep, memo: MemoDep, folder: str, epoch: int,
               k: int = Query(svc.MAX_TABLE_K, ge=1, le=svc.MAX_TABLE_K), keep_twins: bool = True) -> dict[str, Any]:
         """One epoch's review table: every anchor slot with its top-``k`` (see review_service.epoch_table)."""
-        f = svc.load_folder(memo, _folder(settings.data_root, folder))
+        f = svc.load_folder(memo, _folder(settings.data_root, folder), ConfinedFiles(settings.data_root))
         return {"folder": folder, **svc.epoch_table(settings.data_root, f, epoch, k, keep_twins)}
 
     @router.post("/reviews")
