@@ -8,7 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from odoviz_server.curation.locations import BatchSampler, Item, LocationClass, LocationClasses, triplet_counts
+from odoviz_server.curation.locations import (
+    BatchSampler,
+    Item,
+    LocationClass,
+    LocationClasses,
+    triplet_counts,
+)
 
 torch = pytest.importorskip("torch")
 

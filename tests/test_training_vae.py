@@ -38,6 +38,16 @@ from odoviz_server.training.vae_training import (  # noqa: E402
 
 CPU = torch.device("cpu")
 
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One torch thread: these models are tiny, and on a shared 2-core machine OpenMP's thread
+    hand-offs cost more than they save (and put back torch's count for the other tests)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
 # -- the DIP regulariser and the KL term --------------------------------------------------------------
 #: Three samples, two latent dimensions. mean(μ) = (1, 1); centred rows (0, −1), (−1, 0), (1, 1), so
 #: Cov[μ] = (1/3)·[[2, 1], [1, 2]] (divided by B = 3).

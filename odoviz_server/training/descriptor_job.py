@@ -72,10 +72,13 @@ def load_traversals(registry: Any, state_dir: Path, data_root: Path, paths: Sequ
     store = TrajectoryStore(registry, state_dir / "cache", data_root=data_root)
     out = []
     for k, path in enumerate(paths):
-        loaded = store.open(Path(path), parser, conf,
-                            lambda f, m, k=k: progress((k + f) / len(paths), f"loading {Path(path).name}: {m}"))
-        out.append(Traversal.of(loaded))
+        out.append(Traversal.of(store.open(Path(path), parser, conf, _share_of(progress, k, len(paths), Path(path).name))))
     return out
+
+
+def _share_of(progress: Progress, k: int, n: int, name: str) -> Progress:
+    """Progress of loading file ``k`` of ``n`` as its share of the whole."""
+    return lambda f, m: progress((k + f) / n, f"loading {name}: {m}")
 
 
 def prepare(params: TrainDescriptorParams, traversals: Sequence[Traversal], data_root: Path,

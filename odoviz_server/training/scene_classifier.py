@@ -110,7 +110,8 @@ def stratified_split(labels: np.ndarray, validation_fraction: float, seed: int) 
     if not 0.0 <= validation_fraction < 1.0:
         raise ConfError(f"validation_fraction must be in [0, 1), got {validation_fraction}")
     rng = np.random.default_rng(seed)
-    train, val = [], []
+    train: list[int] = []
+    val: list[int] = []
     for c in np.unique(labels):
         members = rng.permutation(np.flatnonzero(labels == c))
         n_val = 0 if validation_fraction == 0 or len(members) < 2 else max(1, round(len(members) * validation_fraction))

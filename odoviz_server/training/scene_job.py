@@ -9,7 +9,8 @@ from __future__ import annotations
 import csv
 import io
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -41,14 +42,43 @@ def run_train_vae(params: TrainVAEParams, trajectories: Sequence[Path], workdir:
         MissingExtraError (no torch), ConfError (bad device, resume mismatch, no images),
         NotFoundError (resume_from without a checkpoint), SceneJobCancelled, TrainingDiverged.
     """
-    from odoviz_server.training.torch_support import describe_device, pick_device, require_torch
+    from odoviz_server.training.torch_support import require_torch
 
     require_torch("job kind 'train_vae'")
+    with torch_threads(params.threads):
+        return _train_vae(params, trajectories, workdir, data_root, state_dir, registry, progress, log, cancelled)
+
+
+@contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """Let torch use ``threads`` CPU threads inside the block (None: leave it), then put back the old
+    count: a worker process runs many jobs, and one job's choice must not stay for the next."""
+    import torch
+
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _train_vae(params: TrainVAEParams, trajectories: Sequence[Path], workdir: Path, data_root: Path,
+               state_dir: Path, registry: Any, progress: Progress, log: Callable[[str], None],
+               cancelled: Callable[[], bool]) -> dict[str, Any]:
     from odoviz_server.training import checkpoints
     from odoviz_server.training.dip import LossConfig
     from odoviz_server.training.scene_data import split_indices
+    from odoviz_server.training.torch_support import describe_device, pick_device
     from odoviz_server.training.vae import VAEConfig
-    from odoviz_server.training.vae_training import BEST_FILE, TrainConfig, TrainHooks, TrainingCancelled, train_vae
+    from odoviz_server.training.vae_training import (
+        BEST_FILE,
+        TrainConfig,
+        TrainHooks,
+        TrainingCancelled,
+        train_vae,
+    )
 
     device = pick_device(params.device)
     resume = best = None
@@ -89,19 +119,24 @@ def _traversal_images(params: TrainVAEParams, trajectories: Sequence[Path], data
 
     store = TrajectoryStore(registry, Path(state_dir) / "cache", data_root=data_root)
     sources, paths, bayers = [], [], []
+    share = LOADING / len(trajectories)
     for k, trajectory in enumerate(trajectories):
-        share = LOADING / len(trajectories)
-        loaded = store.open(trajectory, params.parser, params.conf, lambda f, m, k=k: progress(share * (k + f), m))
+        loaded = store.open(trajectory, params.parser, params.conf, _scaled(progress, share * k, share))
         found = traversal_images(loaded, data_root, camera=params.camera, sample=params.sample,
                                  every_m=params.every_m, every_deg=params.every_deg)
-        log(f"{found.trajectory}: {len(found.paths)} images of {found.poses} "
-            f"{'sampled' if params.sample else ''} poses ({found.camera}); {found.missing} missing")
+        log(f"{found.trajectory}: {len(found.paths)} images of {found.poses}{' sampled' if params.sample else ''} "
+            f"poses ({found.camera}); {found.missing} missing")
         sources.append(found.to_dict())
         paths += found.paths
         bayers += [bayer_of(loaded, found.camera)] * len(found.paths)
     if not paths:
         raise ConfError("train_vae: the traversals have no images (check the camera and that the image files exist)")
     return sources, paths, bayers
+
+
+def _scaled(progress: Progress, start: float, share: float) -> Progress:
+    """``progress`` mapping [0, 1] onto [start, start + share]."""
+    return lambda fraction, message: progress(start + share * fraction, message)
 
 
 def _decode(paths: Sequence[Path], size: int, bayers: Sequence[str | None] | None, workers: int,
@@ -137,10 +172,19 @@ def run_train_scene_classifier(params: TrainSceneClassifierParams, labels_csv: P
         MissingExtraError, ConfError (neither or both VAE sources), NotFoundError, ParseError (labels),
         SceneJobCancelled.
     """
-    from odoviz_server.training.torch_support import describe_device, pick_device, require_torch
+    from odoviz_server.training.torch_support import require_torch
 
     require_torch("job kind 'train_scene_classifier'")
+    with torch_threads(params.threads):
+        return _train_classifier(params, labels_csv, weights, workdir, data_root, state_dir, progress, log,
+                                 cancelled)
+
+
+def _train_classifier(params: TrainSceneClassifierParams, labels_csv: Path, weights: Path | None, workdir: Path,
+                      data_root: Path, state_dir: Path, progress: Progress, log: Callable[[str], None],
+                      cancelled: Callable[[], bool]) -> dict[str, Any]:
     from odoviz_server.training import scene_classifier as sc
+    from odoviz_server.training.torch_support import describe_device, pick_device
     from odoviz_server.training.vae import load_vae
 
     if (weights is None) == (params.vae_job is None):

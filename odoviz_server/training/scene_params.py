@@ -50,6 +50,8 @@ class TrainVAEParams(BaseModel):
     seed: int = Field(default=0, description="seed of the weights, the split, the batch order and z")
     samples: int = Field(default=8, ge=1, le=64, description="images in each reconstruction PNG")
     device: DeviceName = Field(default="auto", description="auto: CUDA when present, else the CPU")
+    threads: int | None = Field(default=None, ge=1, le=256, description="CPU threads torch may use "
+                                                                       "(default: torch's, one per core)")
     resume_from: str | None = Field(default=None, description="id of an earlier train_vae job to continue")
 
     def effective_lambda_d(self) -> float:
@@ -66,7 +68,7 @@ class TrainSceneClassifierParams(BaseModel):
 
     vae_job: str | None = Field(default=None, description="id of a train_vae job whose VAE to use "
                                                          "(or give the input vae_weights)")
-    classes: list[str] = Field(default_factory=lambda: ["rural", "suburban", "urban"],
+    classes: list[str] = Field(default=["rural", "suburban", "urban"],  # pydantic copies it per instance
                                description="the class names the labels CSV may use, in output order")
     validation_fraction: float = Field(default=1 / 3, ge=0, lt=1,
                                        description="share of each class held out (thesis: 1/3)")
@@ -77,6 +79,8 @@ class TrainSceneClassifierParams(BaseModel):
     lr: float = Field(default=0.01, gt=0, description="Adam learning rate")
     seed: int = Field(default=0, description="seed of the split, the head's weights and the batch order")
     device: DeviceName = Field(default="auto", description="where the VAE encodes the images")
+    threads: int | None = Field(default=None, ge=1, le=256, description="CPU threads torch may use "
+                                                                       "(default: torch's, one per core)")
     workers: int = Field(default=4, ge=1, le=32, description="image decoding threads")
 
     @field_validator("classes")

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Protocol
 # viewer), e.g. to type what ``PanelContext.layers()`` returns.
 from odoviz_server.viewer.layers import TrajectoryLayer as TrajectoryLayer
 from odoviz_server.viewer.tab import Tab as Tab
+from odoviz_server.viewer.widgets import set_value as set_value
 
 logger = logging.getLogger(__name__)
 

@@ -10,12 +10,13 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, TypeVar
 
 if TYPE_CHECKING:
-    from viser import GuiInputHandle
+    # The base of every handle with a value (GuiInputHandle, and the progress bar, which is not one).
+    from viser._gui_handles import _GuiInputHandle
 
 T = TypeVar("T")
 
 
-def set_value(handle: GuiInputHandle[T], value: T) -> None:
+def set_value(handle: _GuiInputHandle[T], value: T) -> None:
     """``handle.value = value``: viser sends it to the client and calls ``on_update`` callbacks,
     unless the value is already the handle's."""
     handle.value = value  # type: ignore[misc]

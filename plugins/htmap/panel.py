@@ -37,7 +37,7 @@ from odoviz_server.io.confined import ConfinedFiles
 from odoviz_server.model.thresholds import threshold_from_json
 from odoviz_server.paths import error_body, resolve_in_root
 from odoviz_server.plugins.htmap.run_folder import HTMapRun, offers_htmap, runner_of, whole
-from odoviz_server.viewer.extensions import PanelContext, TrajectoryLayer
+from odoviz_server.viewer.extensions import PanelContext, TrajectoryLayer, set_value
 
 logger = logging.getLogger(__name__)
 
@@ -101,9 +101,9 @@ class HTMapPanel:
         self.source.options = options
         pick = next((label for label, r in self._jobs.items() if r.id == chosen), None)
         if pick is not None:
-            self.source.value = pick
+            set_value(self.source, pick)
         elif self.source.value not in options:
-            self.source.value = FOLDER
+            set_value(self.source, FOLDER)
 
     def refresh_results(self) -> None:
         """Offer the inliers N of the source's loadable result sets in *Result*."""
@@ -116,7 +116,7 @@ class HTMapPanel:
             self.status.content = f"HTMap: {self._message(e)}"
         self.result.options = options
         if self.result.value not in options:
-            self.result.value = options[0]
+            set_value(self.result, options[0])
 
     def show(self) -> OverlayAnswer | None:
         """Overlay the chosen result on the active trajectory (for a job: on its own trajectory,

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from odoviz_server.errors import ConfError, OdovizError
-from odoviz_server.viewer.extensions import PanelContext
+from odoviz_server.viewer.extensions import PanelContext, set_value
 
 if TYPE_CHECKING:
     from odoviz_server.jobs import JobRunner
@@ -118,7 +118,8 @@ class HTMapRun:
             self.status.content = f"Not started: {e.message}"
             return None
         self.job_id = record.id
-        self.bar.value, self.bar.visible, self.cancel_button.visible = 0.0, True, True
+        set_value(self.bar, 0.0)
+        self.bar.visible, self.cancel_button.visible = True, True
         self.status.content = f"Job `{record.id[:8]}` queued.{self.warning}"
         threading.Thread(target=self._follow, args=(record.id,), name="odoviz-htmap-job", daemon=True).start()
         return str(record.id)
@@ -139,7 +140,7 @@ class HTMapRun:
             except Exception:
                 logger.exception("job %s: reading its record failed", job_id)
                 return
-            self.bar.value = 100.0 * float(record.progress)
+            set_value(self.bar, 100.0 * float(record.progress))
             if record.status not in FINAL:
                 self.status.content = f"Job `{job_id[:8]}` {record.status}: {100 * record.progress:.0f} % " \
                                       f"— {record.message}"

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from odoviz_server.review import service as svc
-from odoviz_server.viewer.extensions import PanelContext
+from odoviz_server.viewer.extensions import PanelContext, set_value
 
 NAME = "retrieval_review"
 #: Scene colours: anchor yellow, matches blue, lines green (true positive) or red (false positive).
@@ -50,7 +50,7 @@ class RetrievalPanel:
         options = tuple(self._ids) or (NONE,)
         self.review.options = options
         if self.review.value not in options:
-            self.review.value = options[-1]
+            set_value(self.review, options[-1])
         self.redraw()
 
     def chosen(self) -> svc.Review | None:
