@@ -13,28 +13,20 @@ Run: ``python benchmarks/bench_api.py [--runs 50] [--data DIR]``
 from __future__ import annotations
 
 import argparse
+import itertools
 import shutil
 import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_parse import DEFAULT_DATA, build_full_run, machine  # noqa: E402
+from bench_parse import DEFAULT_DATA, build_full_run  # noqa: E402
 from fastapi.testclient import TestClient  # noqa: E402
+from timing import machine, repeat  # noqa: E402
 
 from odoviz_server.app import create_app  # noqa: E402
 from odoviz_server.settings import Settings  # noqa: E402
-
-
-def timed(fn, runs: int) -> list[float]:  # type: ignore[no-untyped-def]
-    times = []
-    for k in range(runs):
-        start = time.perf_counter()
-        fn(k)
-        times.append((time.perf_counter() - start) * 1e3)
-    return times
 
 
 def summary(label: str, times: list[float]) -> None:
@@ -59,11 +51,12 @@ def main() -> None:
         print(f"loaded {first['poses']} poses ({first['pose_source']})")
         url = f"/api/trajectories/{first['id']}/sample"
         client.get(url)  # the first request computes the prefix sums once
+        k = itertools.count()  # a different every_m on each request, as a dragged slider sends
         summary("GET sample (slider: every_m 1..30 m, 15 deg)",
-                timed(lambda k: client.get(url, params={"every_m": 1 + k % 30, "every_deg": 15}), opts.runs))
+                repeat(lambda: client.get(url, params={"every_m": 1 + next(k) % 30, "every_deg": 15}), opts.runs).ms)
         body = {"reference": first["id"], "targets": [other["id"]]}
         summary("POST match (sampled 12 m / 15 deg vs all)",
-                timed(lambda k: client.post("/api/curation/match", json=body), max(opts.runs // 5, 3)))
+                repeat(lambda: client.post("/api/curation/match", json=body), max(opts.runs // 5, 3)).ms)
 
 
 if __name__ == "__main__":

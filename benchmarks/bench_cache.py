@@ -12,12 +12,10 @@ Run: ``python benchmarks/bench_cache.py [--runs 15]``
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import tempfile
-import time
 import types
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +29,7 @@ from odoviz_server.parsers.tum import TumParser
 from odoviz_server.registry import Registry, build_registry
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_parse import machine  # noqa: E402
+from timing import machine, repeat  # noqa: E402
 
 INS_POSES = 118_763
 IMAGE_POSES = 35_514
@@ -68,16 +66,6 @@ def write_tum(path: Path, n: int, rate_hz: float) -> None:
     np.savetxt(path, table, fmt=["%.6f"] + ["%.9f"] * 7)
 
 
-def timed(fn: Callable[[], Any], runs: int) -> tuple[float, Any]:
-    """Median wall time (ms) of ``runs`` calls of ``fn`` and the last result."""
-    times, result = [], None
-    for _ in range(runs):
-        start = time.perf_counter()
-        result = fn()
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times), result
-
-
 def bench_case(registry: Registry, work: Path, file: Path, parser: str, runs: int) -> dict[str, float]:
     """Median first-open and reopen times (ms) of ``file``, plus cache size and JSON timing."""
     parse_runs = max(3, runs // 5)
@@ -86,14 +74,16 @@ def bench_case(registry: Registry, work: Path, file: Path, parser: str, runs: in
     def first_open() -> Any:
         return TrajectoryStore(registry, work / f"cold{next(counter)}").open(file, parser)
 
-    parse_ms, _ = timed(first_open, parse_runs)
+    parse_ms = repeat(first_open, parse_runs).median_ms
     warm = work / "warm"
     TrajectoryStore(registry, warm).open(file, parser)
-    reopen_ms, loaded = timed(lambda: TrajectoryStore(registry, warm).open(file, parser), runs)
+    reopen = repeat(lambda: TrajectoryStore(registry, warm).open(file, parser), runs)
+    reopen_ms, loaded = reopen.median_ms, reopen.result
     if not loaded.from_cache:
         raise SystemExit("reopen did not come from the cache")
-    detect_ms, _ = timed(lambda: TrajectoryStore(registry, warm).open(file), runs) if parser == "tum" else (0.0, 0)
-    json_ms, data = timed(lambda: to_json(pose_columns(loaded.trajectory)), runs)
+    detect_ms = repeat(lambda: TrajectoryStore(registry, warm).open(file), runs).median_ms if parser == "tum" else 0.0
+    as_json = repeat(lambda: to_json(pose_columns(loaded.trajectory)), runs)
+    json_ms, data = as_json.median_ms, as_json.result
     entry = TrajectoryStore(registry, warm).entry_path(loaded.id)
     return {"poses": len(loaded.trajectory), "parse_ms": parse_ms, "reopen_ms": reopen_ms, "detect_reopen_ms": detect_ms,
             "entry_mb": entry.stat().st_size / 1e6, "json_ms": json_ms, "json_mb": len(data) / 1e6}

@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_parse import DEFAULT_DATA, machine, time_it  # noqa: E402
+from bench_parse import DEFAULT_DATA  # noqa: E402
+from timing import machine, times_ms  # noqa: E402
 
 from odoviz_server.curation.matching import MatchParams, match_poses  # noqa: E402
 from odoviz_server.curation.sampling import adaptive_sample, sample_steps, steps_of  # noqa: E402
@@ -116,20 +117,20 @@ def bench_full_size(data: Path, runs: int) -> None:
     every = np.arange(len(a))
     print(f"full-size run: {len(a)} poses, {steps.cum_m[-1] / 1e3:.2f} km; second traversal {len(b)} poses")
     report("sampling: steps_of + sample_steps (12 m, 15 deg)",
-           time_it(lambda: sample_steps(steps_of(a), EVERY_M, EVERY_DEG), runs), 5)
-    report("sampling: sample_steps on cached steps", time_it(lambda: sample_steps(steps, EVERY_M, EVERY_DEG), runs), 5)
+           times_ms(lambda: sample_steps(steps_of(a), EVERY_M, EVERY_DEG), runs), 5)
+    report("sampling: sample_steps on cached steps", times_ms(lambda: sample_steps(steps, EVERY_M, EVERY_DEG), runs), 5)
     m = match_poses(a, queries, b)
     d = m.delta_m[m.matched]
     print(f"  {len(queries)} sampled queries: {m.matched.sum()} matched, delta_m median {np.median(d):.2f} m, "
           f"p90 {np.percentile(d, 90):.2f} m, max {d.max():.2f} m")
     report(f"matching: {len(queries)} sampled queries vs {len(b)} poses",
-           time_it(lambda: match_poses(a, queries, b), runs), 100)
+           times_ms(lambda: match_poses(a, queries, b), runs), 100)
     m = match_poses(a, every, b)
     print(f"  all {len(a)} queries: {m.matched.sum()} matched")
-    report(f"matching: all {len(a)} vs {len(b)} poses", time_it(lambda: match_poses(a, every, b), runs), 1000)
+    report(f"matching: all {len(a)} vs {len(b)} poses", times_ms(lambda: match_poses(a, every, b), runs), 1000)
     wide = MatchParams(tau_loss=float("inf"))
     report(f"matching: all {len(a)} vs {len(b)}, tau_loss = inf (search radius 30 m, not 10 m)",
-           time_it(lambda: match_poses(a, every, b, wide), max(3, runs // 2)))
+           times_ms(lambda: match_poses(a, every, b, wide), max(3, runs // 2)))
 
 
 def bench_growth(sizes: list[int], runs: int) -> None:
@@ -149,7 +150,7 @@ def bench_growth(sizes: list[int], runs: int) -> None:
             ("all vs all", partial(match_poses, a, every, b)),
         ]
         for label, fn in timed:
-            cells.append(report(f"  {n:,} poses, {label}", time_it(fn, k)))
+            cells.append(report(f"  {n:,} poses, {label}", times_ms(fn, k)))
         print(" | ".join(cells), flush=True)
 
 

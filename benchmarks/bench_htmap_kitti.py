@@ -20,14 +20,14 @@ import argparse
 import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_parse import DEFAULT_DATA, machine  # noqa: E402
+from bench_parse import DEFAULT_DATA  # noqa: E402
+from timing import machine, repeat  # noqa: E402
 
 from odoviz_server.htmap.mapper import STAGES  # noqa: E402
 from odoviz_server.htmap.params import LAUNCH_DEFAULTS  # noqa: E402
@@ -46,15 +46,6 @@ def kitti_npz(data: Path, folder: Path, seed: int = 3) -> tuple[Path, list[Path]
     names = [f"{i:06d}.png" for i in range(len(g))]
     np.savez(folder / "k00.npz", descriptors=g, paths=np.array(names))
     return folder / "k00.npz", [folder / "image_2" / s for s in names]
-
-
-def timed(runs: int, fn: Any) -> tuple[list[float], dict[str, Any]]:
-    walls, out = [], {}
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        out = fn()
-        walls.append(time.perf_counter() - t0)
-    return walls, out
 
 
 def report(title: str, walls: list[float], s: dict[str, Any], key: str) -> None:
@@ -79,9 +70,10 @@ def bench_kitti(data: Path, runs: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         npz, images = kitti_npz(data, Path(tmp))
         gt = data / "htmap" / "htmap_gt_loops" / "loops_k00.csv"
-        walls, s = timed(runs, lambda: run_htmap(
+        t = repeat(lambda: run_htmap(
             images, descriptor={"name": "precomputed", "path": str(npz)}, params=params, sweep=KITTI_SWEEP,
-            sweep_param="t_loop", workdir=Path(tmp) / "work", ground_truth=gt))
+            sweep_param="t_loop", workdir=Path(tmp) / "work", ground_truth=gt), runs)
+        walls, s = list(t.seconds), t.result
     print(f"KITTI 00 params: t_nn {params.t_nn}, t_llc {params.t_llc}, disc_recent {params.disc_recent}, "
           f"image_likelihood {params.image_likelihood}, t_loop sweep {KITTI_SWEEP}")
     report("KITTI 00, simulated 128-d descriptors, verification off", walls, s, "t_loop")
@@ -115,9 +107,10 @@ def bench_demo(demo: Path | None, runs: int) -> None:
         root = demo if demo is not None else generate(Path(tmp) / "demo", images=True)
         frames = demo_frames(root, Path(tmp))
         for workers in (1, 2):
-            walls, s = timed(runs, lambda w=workers: run_htmap(
+            t = repeat(lambda w=workers: run_htmap(
                 frames["paths"], bayer=frames["bayer"], descriptor={"name": "phog"}, params=params,
-                sweep=DEMO_SWEEP, workdir=Path(tmp) / f"work{w}", ground_truth=frames["gt"], workers=w))
+                sweep=DEMO_SWEEP, workdir=Path(tmp) / f"work{w}", ground_truth=frames["gt"], workers=w), runs)
+            walls, s = list(t.seconds), t.result
             per_image = 1e3 * s["runtime_s"]["describe_wall"] / s["n_images"]
             report(f"demo {DEMO_RUN.split('/')[1]}, PHOG + FAST/ORB + verification, workers {workers} "
                    f"(describe {per_image:.1f} ms/image wall)", walls, s, "t_inliers")

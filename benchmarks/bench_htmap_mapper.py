@@ -19,13 +19,13 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_parse import DEFAULT_DATA, machine  # noqa: E402
+from bench_parse import DEFAULT_DATA  # noqa: E402
+from timing import machine, repeat  # noqa: E402
 
 from odoviz_server.htmap.evaluate import location_stats, recall_at_100_precision  # noqa: E402
 from odoviz_server.htmap.groundtruth import read_gt_csv  # noqa: E402
@@ -85,13 +85,9 @@ def bench_growth(runs: int, sizes: list[int]) -> None:
           + " ".join(f"{s:>9}" for s in STAGES[:4]) + " | per image (last 500) ms: "
           + " ".join(f"{s:>8}" for s in STAGES[:4]))
     for n in sizes:
-        walls = []
-        result = None
-        for _ in range(runs if n < len(recs) else max(1, runs)):
-            t0 = time.perf_counter()
-            result = run_mapping(recs[:n], p, distance=l2, keep_trace=False)
-            walls.append(time.perf_counter() - t0)
-        assert result is not None
+        timed = repeat(lambda n=n: run_mapping(recs[:n], p, distance=l2, keep_trace=False),
+                       runs if n < len(recs) else max(1, runs))
+        walls, result = timed.seconds, timed.result
         per = stage_rows(result)
         print(f"{n:>7} {statistics.median(walls):>8.2f}s {min(walls):>6.2f}s {max(walls):>6.2f}s "
               f"{result.n_locations:>5} {result.loops.count:>6} | "
@@ -120,10 +116,9 @@ def bench_kitti(data: Path, quick: bool) -> None:
             runs, walls = {}, []
             for t_loop in t_loops:
                 p: HTMapParams = base.replace(t_nn=t_nn, t_llc=t_llc, t_loop=t_loop)
-                t0 = time.perf_counter()
-                r = run_mapping(recs, p, distance=l2, keep_trace=False)
-                walls.append(time.perf_counter() - t0)
-                runs[t_loop] = r
+                one = repeat(lambda p=p: run_mapping(recs, p, distance=l2, keep_trace=False), 1)
+                walls.append(one.seconds[0])
+                runs[t_loop] = one.result
             ev = recall_at_100_precision({k: v.loops for k, v in runs.items()}, gt, 10)
             at = next((e for e in ev["runs"] if e["run"] == 0.3), ev["runs"][0])
             stats = location_stats(runs[t_loops[0]].img2loc, runs[t_loops[0]].loops)

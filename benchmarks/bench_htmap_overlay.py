@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_parse import DEFAULT_DATA, machine, time_it  # noqa: E402
+from bench_parse import DEFAULT_DATA  # noqa: E402
+from timing import machine, times_ms  # noqa: E402
 
 from odoviz_server.htmap.evaluate import location_stats, pr_counts  # noqa: E402
 from odoviz_server.htmap.groundtruth import read_gt_csv, read_gt_mat  # noqa: E402
@@ -98,36 +99,36 @@ def bench_synthetic(runs: int, dense: bool) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         report("write img2loc + sparse + processed (21,815 images)",
-               time_it(lambda: write_results(folder, INLIERS, img2loc, loops, loops_format="sparse"), runs))
+               times_ms(lambda: write_results(folder, INLIERS, img2loc, loops, loops_format="sparse"), runs))
         stats = location_stats(img2loc, loops)
         print(f"synthetic run: {N_IMAGES} images, {stats['n_locations']} locations, {loops.count} loops, "
               f"continuity {stats['continuity']:.3f} (t_ci {stats['t_ci']})")
         report("overlay 21,815 images: load (processed) + colours/segments + statistics",
-               time_it(overlay_of(folder, N_IMAGES), runs), 1000)
+               times_ms(overlay_of(folder, N_IMAGES), runs), 1000)
         report("overlay 21,815 images, reading the sparse file instead",
-               time_it(overlay_of(folder, N_IMAGES, f"htmap_loops_{INLIERS}.txt"), runs), 1000)
+               times_ms(overlay_of(folder, N_IMAGES, f"htmap_loops_{INLIERS}.txt"), runs), 1000)
         r = load_result(folder)
-        report("  of which build_overlay alone", time_it(lambda: build_overlay(r.img2loc, r.loops), runs))
+        report("  of which build_overlay alone", times_ms(lambda: build_overlay(r.img2loc, r.loops), runs))
         if dense:
             path = folder / "dense" / f"htmap_loops_{INLIERS}.txt"
-            report("write dense loops (21,815², 0.95 GB)", time_it(lambda: write_loops(path, loops, "dense"), 1))
+            report("write dense loops (21,815², 0.95 GB)", times_ms(lambda: write_loops(path, loops, "dense"), 1))
             print(f"  dense file: {path.stat().st_size / 1e9:.3f} GB")
-            report("read dense loops (streamed)", time_it(lambda: read_loops(path, expected_images=N_IMAGES), 3))
+            report("read dense loops (streamed)", times_ms(lambda: read_loops(path, expected_images=N_IMAGES), 3))
             print(f"  peak traced memory of the dense read: {peak_mb(lambda: read_loops(path)):.1f} MB")
 
 
 def bench_real(data: Path, runs: int) -> None:
     folder = data / "htmap" / "odoviz_htmap_results"
-    report("real OdoViz example (870 images): load + overlay + statistics", time_it(overlay_of(folder, 870), runs))
+    report("real OdoViz example (870 images): load + overlay + statistics", times_ms(overlay_of(folder, 870), runs))
     csv = data / "htmap" / "htmap_gt_loops" / "loops_sl.csv"
     mat = data / "htmap" / "emiliofidalgo_gtruths" / "groundtruth_StLucia.mat"
-    report("St Lucia GT: read loops_sl.csv", time_it(lambda: read_gt_csv(csv), runs))
-    report("St Lucia GT: read groundtruth_StLucia.mat (streamed)", time_it(lambda: read_gt_mat(mat), 3))
+    report("St Lucia GT: read loops_sl.csv", times_ms(lambda: read_gt_csv(csv), runs))
+    report("St Lucia GT: read groundtruth_StLucia.mat (streamed)", times_ms(lambda: read_gt_mat(mat), 3))
     gt = read_gt_csv(csv)
     perfect = Loops.from_rows([r[:1] for r in gt.rows()])
     counts = pr_counts(perfect, gt, 50)
     print(f"  perfect detections: P {counts.precision}, R {counts.recall} ({counts.tp} TP, m = 50)")
-    report("St Lucia GT: evaluate perfect detections (pr_counts)", time_it(lambda: pr_counts(perfect, gt, 50), runs))
+    report("St Lucia GT: evaluate perfect detections (pr_counts)", times_ms(lambda: pr_counts(perfect, gt, 50), runs))
 
     import scipy.io
 

@@ -36,9 +36,9 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "tests"))
 from bench_htmap_overlay import INLIERS, N_IMAGES, report, synthetic_run  # noqa: E402
-from bench_parse import machine, time_it  # noqa: E402
 from fastapi.testclient import TestClient  # noqa: E402
 from test_viewer_offsets_panel import ServerAsClient  # noqa: E402
+from timing import machine, times_ms  # noqa: E402
 
 from odoviz_server.app import create_app  # noqa: E402
 from odoviz_server.htmap.results import write_results  # noqa: E402
@@ -109,13 +109,13 @@ def bench_api(root: Path, runs: int) -> None:
     print(f"API answer: {got['n_poses']} poses, {got['stats']['n_locations']} locations, "
           f"{got['stats']['loop_count']} loops")
     bump = touch(root)
-    report("API overlay, files read (cold)", time_it(cold(bump, request()), runs), 1000)
-    report("API overlay, memo hit (warm)", time_it(request(), runs), 1000)
+    report("API overlay, files read (cold)", times_ms(cold(bump, request()), runs), 1000)
+    report("API overlay, memo hit (warm)", times_ms(request(), runs), 1000)
     ev = request(ground_truth=GT, margin=10)()
     assert isinstance(ev, dict)
     print(f"  evaluation: P {ev['evaluation']['precision']}, R {ev['evaluation']['recall']}")
     report("API overlay + evaluation, results and ground truth read (cold)",
-           time_it(cold(touch(root, GT), request(ground_truth=GT)), runs), 1000)
+           times_ms(cold(touch(root, GT), request(ground_truth=GT)), runs), 1000)
 
 
 def bench_viewer(root: Path, runs: int) -> None:
@@ -133,10 +133,10 @@ def bench_viewer(root: Path, runs: int) -> None:
         answer = panel.show()
         assert answer is not None, panel.status.content
         print(f"viewer: {len(panel._cloud.points)} location points, {len(panel._lines.points)} loop segments")
-        report("viewer panel show(), files read (cold)", time_it(cold(touch(root), panel.show), runs), 1000)
-        report("viewer panel show(), memo hit (warm)", time_it(panel.show, runs), 1000)
+        report("viewer panel show(), files read (cold)", times_ms(cold(touch(root), panel.show), runs), 1000)
+        report("viewer panel show(), memo hit (warm)", times_ms(panel.show, runs), 1000)
         session.set_view("index", 0.05)
-        report("viewer panel redraw() (time on z moved)", time_it(panel.redraw, runs), 1000)
+        report("viewer panel redraw() (time on z moved)", times_ms(panel.redraw, runs), 1000)
     finally:
         session.close()
         server.stop()

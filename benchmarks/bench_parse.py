@@ -12,17 +12,17 @@ Prints the median, min and max wall time of the parse (read + interpolate + ENU)
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
+import sys
 import tempfile
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from odoviz_server.registry import Registry, build_registry
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from timing import machine, times_ms  # noqa: E402
+
+from odoviz_server.registry import Registry, build_registry  # noqa: E402
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 SAMPLE_RUN = "oxford_robotcar/2014-12-10-18-10-50"
@@ -82,35 +82,11 @@ def build_full_run(data: Path, folder: Path) -> Path:
     return run / "gps" / "ins.csv"
 
 
-def time_it(fn: Callable[[], object], runs: int) -> list[float]:
-    """Wall times in ms of ``runs`` calls of ``fn`` after one warm-up call."""
-    fn()
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - start) * 1e3)
-    return times
-
-
 def report(label: str, times: list[float], target_ms: float) -> None:
     med = statistics.median(times)
     verdict = "within" if med <= target_ms else "OVER"
     print(f"{label}: median {med:.1f} ms, min {min(times):.1f} ms, max {max(times):.1f} ms "
           f"over {len(times)} runs (target <= {target_ms:.0f} ms: {verdict})")
-
-
-def machine() -> str:
-    """``nproc`` and the CPU model, for the record."""
-    model = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{os.cpu_count()} CPUs ({model}), Python {platform.python_version()}, numpy {np.__version__}"
 
 
 def bench_robotcar(registry: Registry, data: Path, runs: int) -> None:
@@ -121,7 +97,7 @@ def bench_robotcar(registry: Registry, data: Path, runs: int) -> None:
         t = parser.load(ins, conf)
         print(f"RobotCar full-size: {INS_ROWS} INS rows, {len(t)} image poses, "
               f"{len(t) - int(np.count_nonzero(np.asarray(t.valid)))} outside the INS span")
-        report("RobotCar INS -> image poses", time_it(lambda: parser.load(ins, conf), runs), 150)
+        report("RobotCar INS -> image poses", times_ms(lambda: parser.load(ins, conf), runs), 150)
 
 
 def bench_kitti(registry: Registry, data: Path, runs: int) -> None:
@@ -133,7 +109,7 @@ def bench_kitti(registry: Registry, data: Path, runs: int) -> None:
     path = data / "kitti_odometry" / "KITTI_00_gt.txt"
     conf = parser.resolve_conf({})
     print(f"KITTI 00 ({names[0]}): {len(parser.load(path, conf))} poses")
-    report("KITTI 00", time_it(lambda: parser.load(path, conf), runs), 20)
+    report("KITTI 00", times_ms(lambda: parser.load(path, conf), runs), 20)
 
 
 def main() -> None:

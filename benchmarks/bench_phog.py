@@ -22,14 +22,14 @@ import argparse  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
-import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_parse import DEFAULT_DATA, machine, report, time_it  # noqa: E402
+from bench_parse import DEFAULT_DATA, report  # noqa: E402
+from timing import machine, repeat, times_ms  # noqa: E402
 
 from odoviz_server.htmap.describe import DescribeConf, describe_images  # noqa: E402
 from odoviz_server.htmap.global_descriptors import PHOGDescriptor  # noqa: E402
@@ -48,7 +48,7 @@ def sample_image(data: Path) -> np.ndarray:
 
 
 def bench_single(image: np.ndarray, runs: int) -> None:
-    report(f"PHOG 60 bins x 3 levels, {image.shape[1]}x{image.shape[0]}", time_it(lambda: phog(image), runs), 30)
+    report(f"PHOG 60 bins x 3 levels, {image.shape[1]}x{image.shape[0]}", times_ms(lambda: phog(image), runs), 30)
     lf = local_features(image)
     times = [local_features(image) for _ in range(runs)]
     det = [t.t_detect_s * 1e3 for t in times]
@@ -66,11 +66,9 @@ def bench_describe(image: np.ndarray, n: int, runs: int) -> None:
             cv2.imwrite(str(p), np.roll(image, 7 * i, axis=1))
             paths.append(p)
         for workers in (1, 2):
-            walls = []
-            for _ in range(max(1, runs // 5)):
-                t0 = time.perf_counter()
-                recs = describe_images(paths, conf, workers=workers, chunk_size=4)
-                walls.append((time.perf_counter() - t0) * 1e3 / n)
+            timed = repeat(lambda w=workers: describe_images(paths, conf, workers=w, chunk_size=4),
+                           max(1, runs // 5))
+            walls, recs = [ms / n for ms in timed.ms], timed.result
             stage = np.median(np.array([r.times_s for r in recs]), axis=0) * 1e3
             print(f"describe {n} PNG images, workers={workers}: median {statistics.median(walls):.1f} ms/image "
                   f"wall over {len(walls)} runs (in-worker medians: global {stage[0]:.1f}, detect {stage[1]:.1f}, "

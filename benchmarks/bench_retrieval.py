@@ -18,13 +18,13 @@ import argparse
 import resource
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_parse import DEFAULT_DATA, machine, report, time_it  # noqa: E402
+from bench_parse import DEFAULT_DATA, report  # noqa: E402
+from timing import machine, repeat, times_ms  # noqa: E402
 
 from odoviz_server.review.metrics import epoch_metrics  # noqa: E402
 from odoviz_server.review.readers import find_epochs, load_epoch, load_image_index  # noqa: E402
@@ -56,7 +56,7 @@ def bench_epochs(data: Path, runs: int) -> None:
     print(f"(i) {len(metrics)} epochs, B = {metrics[0]['batch_size']}: "
           + ", ".join(f"{m['epoch']}: R@1 {m['recall_at_k'][0]:.2f} AUC {m['roc_auc']:.3f} "  # type: ignore[index]
                       f"NMI {m['nmi']:.3f}" for m in metrics))
-    report("(i) load 7 epochs + data.json, all metrics", time_it(lambda: load_and_score(folder), runs), 200)
+    report("(i) load 7 epochs + data.json, all metrics", times_ms(lambda: load_and_score(folder), runs), 200)
 
 
 def check_sample(q: np.ndarray, d: np.ndarray, indices: np.ndarray, samples: int = 8) -> bool:
@@ -74,11 +74,8 @@ def bench_topk(size: tuple[int, int, int], runs: int, threads: int) -> None:
     q = rng.random((nq, dim), dtype=np.float32)
     d = rng.random((nd, dim), dtype=np.float32)
     before = peak_rss_mb()
-    times = []
-    for _ in range(max(runs, 1)):
-        start = time.perf_counter()
-        result = top_k(q, d, K)
-        times.append(time.perf_counter() - start)
+    timed = repeat(lambda: top_k(q, d, K), max(runs, 1))
+    times, result = timed.seconds, timed.result
     med = statistics.median(times)
     peak = peak_rss_mb()
     verdict = "within" if med <= 30 and peak <= 2048 else "OVER"

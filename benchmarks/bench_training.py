@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import tempfile
 import time
@@ -32,22 +31,15 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_parse import machine  # noqa: E402
+from timing import machine, repeat  # noqa: E402
 
 ST_LUCIA_IMAGES = 21_815
 
 
 def median_ms(fn: Callable[[], object], runs: int, sync: Callable[[], None] = lambda: None) -> tuple[float, float, float]:
     """(median, min, max) wall ms of ``runs`` calls after one warm-up."""
-    fn()
-    sync()
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        fn()
-        sync()
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times), min(times), max(times)
+    t = repeat(fn, runs, warmup=1, sync=sync)
+    return t.median_ms, t.min_ms, t.max_ms
 
 
 def show(label: str, t: tuple[float, float, float], extra: str = "") -> None:
@@ -160,8 +152,8 @@ def bench_quality(args: argparse.Namespace) -> None:
     paths = [r / "gps" / "ins.csv" for r in runs if (r / "gps" / "ins.csv").is_file()]
     params = TrainDescriptorParams(backbone="tiny", tiny_width=16, conv_blocks=1, block_channels=128,
                                    embedding_dim=64, image_width=160, image_height=120, epochs=args.epochs,
-                                   lr=1e-3, lr_decay=0.97, device=args.device, eval_classes=40,
-                                   eval_per_class=3, workers=2, seed=0)
+                                   lr=1e-3, lr_decay=0.98, device=args.device, eval_classes=40,
+                                   eval_per_class=6, workers=2, seed=0)
     registry = build_registry()
     state = Path(tempfile.mkdtemp(prefix="odoviz-train-"))
     work = state / "jobs" / ("0" * 32) / "work"

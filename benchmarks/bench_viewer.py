@@ -22,8 +22,10 @@ from pathlib import Path
 import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "browser"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from timing import machine  # noqa: E402
 from viewer_ui import SCENE_BOX, field, red_orange  # noqa: E402
 
 ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox", "--disable-background-networking",
@@ -53,6 +55,7 @@ def main(root: str, paths: list[str]) -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
+    print(f"machine: {machine()}")
     env = {**os.environ, "ODOVIZ_STATE_DIR": tempfile.mkdtemp()}
     proc = subprocess.Popen([sys.executable, "-m", "odoviz_server.cli", "serve", "--data", root, "--port", str(port)],
                             env=env, stderr=subprocess.DEVNULL)

@@ -110,7 +110,7 @@ def test_a_finished_job_opens_on_its_trajectory(session: Session, finished: dict
     panel.refresh_jobs()
     (label,) = [o for o in panel.source.options if finished["id"][:8] in o]
     panel.source.value = label
-    assert panel.result.options == ("20",), (panel.status.content, panel.source.value, panel._folder())
+    assert panel.result.options == ("20",), panel.status.content
     assert session.layers == []
     answer = panel.show()  # loads the job's trajectory, sampled as the job sampled it
     assert answer is not None, panel.status.content

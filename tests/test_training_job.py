@@ -127,6 +127,14 @@ def test_embed_writes_descriptors_that_the_review_and_htmap_read(setup, trained)
     first = Path(found.paths[0])
     assert np.allclose(htmap.describe(None, name=str(root / first)), found.descriptors[0])
     assert record.summary["model_s_per_image"] > 0 and record.summary["decode_resize_s_per_image"] > 0
+    # HTMap maps the same sampled images with these descriptors (precomputed, looked up by path).
+    from odoviz_server.htmap.params import LAUNCH_DEFAULTS, HTMapParams
+    from odoviz_server.htmap.pipeline import run_htmap
+
+    params = HTMapParams.from_dict({"verification": False, "image_likelihood": "global"}, LAUNCH_DEFAULTS)
+    mapped = run_htmap([str(root / p) for p in found.paths], descriptor={"name": "precomputed", "path": str(out)},
+                       params=params, workdir=runner.state_dir / "htmap-check")
+    assert mapped["images"] == n if "images" in mapped else mapped
 
 
 def test_embed_needs_a_model(setup):

@@ -248,3 +248,21 @@ def test_cancel_stops_between_batches_and_keeps_the_last_checkpoint(tmp_path):
     with pytest.raises(TrainingCancelled, match="epoch 2"):
         _train(tmp_path, 5, hooks=TrainHooks(cancelled=cancelled))
     assert checkpoints.load_checkpoint(tmp_path / "checkpoint" / "last.pt").epoch == 1
+
+
+def test_training_stops_early_and_keeps_the_best_epoch(tmp_path, monkeypatch):
+    from odoviz_server.training import vae_training
+
+    losses = iter([5.0, 3.0, 4.0, 4.5, 6.0, 1.0])  # best at epoch 2, then 2 epochs without a better one
+
+    def fake_validation(*args, **kwargs):
+        return {"loss": next(losses), "reconstruction": 0.0, "kl": 0.0, "dip": 0.0}
+
+    monkeypatch.setattr(vae_training, "_evaluate", fake_validation)
+    (tmp_path / "work").mkdir()
+    result = train_vae(_images(), SPLIT, SMALL, LossConfig("vae"), TrainConfig(epochs=6, patience=2, batch_size=6),
+                       device=CPU, workdir=tmp_path / "work", checkpoint=tmp_path / "checkpoint" / "last.pt")
+    assert result["stopped_early"] and result["epochs"] == 4
+    assert (result["best_epoch"], result["best_validation_loss"]) == (2, 3.0)
+    _, info = load_vae(tmp_path / "work" / "vae.pt")
+    assert info["epoch"] == 2

@@ -112,7 +112,7 @@ class ConfinedFiles:
             raise PathError(f"{self.shown(path)!r} lies outside {self.label}")
         real = _realpath(path, self.shown(path))
         if not real.is_relative_to(self._real_root):
-            raise PathError(f"{self.shown(path)!r} leads outside {self.label} (a symlink to a file outside it)")
+            raise PathError(f"{self.shown(path)!r} leads outside {self.label} through a symlink")
         return real
 
     def inside(self, path: Path | str) -> bool:

@@ -32,7 +32,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -43,7 +43,6 @@ from odoviz_server.model.parser_base import Parser, Progress, no_progress
 from odoviz_server.model.summary import summarize
 from odoviz_server.model.trajectory import PointCloud, Trajectory, TrajectoryMeta
 from odoviz_server.paths import relative_to_root
-from odoviz_server.registry import Registry
 
 try:  # POSIX; elsewhere only the in-process lock protects a key
     import fcntl
@@ -51,6 +50,15 @@ except ImportError:  # pragma: no cover - not on the platforms we run on
     fcntl = None  # type: ignore[assignment]
 
 log = logging.getLogger(__name__)
+
+
+class ParserLookup(Protocol):
+    """Where the store finds parsers: the plugin registry (``odoviz_server.registry.Registry``). A
+    protocol, so the model never imports the registry, which sits above it (docs/architecture.md)."""
+
+    def parser(self, name: str) -> type[Parser]: ...
+
+    def detect(self, path: Path) -> type[Parser]: ...
 
 #: Bump when the layout of cache entries changes; older entries are then rebuilt.
 CACHE_FORMAT = 1
@@ -176,7 +184,7 @@ class TrajectoryStore:
         files: the data root's opener (None without a data root): plugins open files through it.
     """
 
-    def __init__(self, registry: Registry, cache_dir: Path, *, data_root: Path | None = None,
+    def __init__(self, registry: ParserLookup, cache_dir: Path, *, data_root: Path | None = None,
                  memory_items: int = 8) -> None:
         self.registry = registry
         self.cache_dir = Path(cache_dir)

@@ -38,7 +38,13 @@ from odoviz_server.training.data import (
 )
 from odoviz_server.training.evaluation import REPORTED, evaluate, write_image_index
 from odoviz_server.training.params import TrainDescriptorParams
-from odoviz_server.training.torch_support import describe_device, pick_device, require_torch, seed_everything
+from odoviz_server.training.torch_support import (
+    describe_device,
+    pick_device,
+    require_torch,
+    seed_everything,
+    set_threads,
+)
 
 Progress = Callable[[float, str], None]
 CURVE = "curve.json"
@@ -129,6 +135,7 @@ def run_training(params: TrainDescriptorParams, reference: Path, others: Sequenc
     """
     torch = require_torch("job kind 'train_descriptor'")
     device = pick_device(params.device)
+    set_threads(params.threads)
     resume = None if params.resume_from is None else ck.load_checkpoint(
         ck.find_job_checkpoint(state_dir, params.resume_from))
     progress(0.0, "loading the traversals")

@@ -29,7 +29,7 @@ from odoviz_server.paths import relative_to_root
 from odoviz_server.training import checkpoints as ck
 from odoviz_server.training.augment import resize
 from odoviz_server.training.params import EmbedParams
-from odoviz_server.training.torch_support import describe_device, pick_device, require_torch
+from odoviz_server.training.torch_support import describe_device, pick_device, require_torch, set_threads
 
 OUTPUT = "descriptors.npz"
 SAMPLED = "sampled_poses.json"
@@ -72,6 +72,7 @@ def run_embed(params: EmbedParams, trajectory: Path, model: Path | None, workdir
     from odoviz_server.training.model import load_model
 
     device = pick_device(params.device)
+    set_threads(params.threads)
     path = model_file(params, model, state_dir)
     net, size, info = load_model(path, device)
     progress(0.0, "loading the trajectory")

@@ -71,6 +71,7 @@ class TrainDescriptorParams(ModelParams):
     seed: int = Field(default=0, description="seed of every random draw")
     device: DeviceName = Field(default="auto", description="auto: CUDA when present, else the CPU")
     workers: int = Field(default=0, ge=0, le=32, description="image decoding threads (0: in the training loop)")
+    threads: int | None = Field(default=None, ge=1, le=256, description="torch CPU threads (default: half the CPUs)")
     resume_from: str | None = Field(default=None, description="id of an earlier train_descriptor job to continue")
 
     def model_params(self) -> ModelParams:
@@ -92,4 +93,5 @@ class EmbedParams(BaseModel):
     all_poses: bool = Field(default=False, description="embed every pose's image instead of the sampled ones")
     batch_size: int = Field(default=64, ge=1, le=4096, description="images per forward pass")
     workers: int = Field(default=2, ge=0, le=32, description="image decoding threads")
+    threads: int | None = Field(default=None, ge=1, le=256, description="torch CPU threads (default: half the CPUs)")
     device: DeviceName = Field(default="auto", description="auto: CUDA when present, else the CPU")

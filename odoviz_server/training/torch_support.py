@@ -7,6 +7,7 @@ so a server without the ``train`` extra can import every training module (to lis
 from __future__ import annotations
 
 import importlib.util
+import os
 import random
 from types import ModuleType
 from typing import Any, Literal
@@ -95,3 +96,17 @@ def seed_everything(seed: int) -> np.random.Generator:
     np.random.seed(seed % 2**32)  # noqa: NPY002 (third-party code may still use the global state)
     torch.manual_seed(seed)
     return np.random.default_rng(seed)
+
+
+def set_threads(threads: int | None = None) -> int:
+    """Set torch's CPU thread count (``None``: half the CPUs, at least 1) and return it.
+
+    Why not all CPUs: the job runner runs two jobs at once by default, and torch's thread pools spin
+    while they wait, so two jobs (or a job and the server) each using every core run several times
+    slower than with half each (measured: a tiny-backbone batch took 1.8 s with 2 threads and 0.5 s
+    with 1 on a loaded 2-CPU machine).
+    """
+    torch = require_torch()
+    n = threads if threads is not None else max(1, (os.cpu_count() or 1) // 2)
+    torch.set_num_threads(n)
+    return n

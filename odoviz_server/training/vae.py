@@ -149,14 +149,17 @@ class VAEEncoder(nn.Module):
             else:
                 fused.append(layer)
         vae.train(was_training)
-        self.encoder = nn.Sequential(*fused)
+        # channels-last (NHWC) convolutions: oneDNN and cuDNN run them faster, the 3-channel first
+        # layer by about 10× on a CPU (docs/scene_descriptors.md, "Performance").
+        self.encoder = nn.Sequential(*fused).to(memory_format=torch.channels_last)
         self.fc_mu = vae.fc_mu
         self.config = vae.config
         self.eval()
 
     def forward(self, x: Tensor) -> Tensor:
         """μ (B, latent_dim) of images ``x`` (B, 3, S, S) in [0, 1]."""
-        return self.fc_mu(torch.flatten(self.encoder(x), 1))
+        h = self.encoder(x.contiguous(memory_format=torch.channels_last))
+        return self.fc_mu(torch.flatten(h, 1))
 
 
 def to_input(images: Any, device: Any = "cpu") -> Tensor:

@@ -191,7 +191,9 @@ def _check_inputs(images: np.ndarray, train_idx: np.ndarray, val_idx: np.ndarray
 
 def _new_run(model_config: VAEConfig, config: TrainConfig, device: Any) -> _Run:
     generator = seed_everything(config.seed)  # before the model: the seed decides its initial weights
-    model = ConvVAE(model_config).to(device)
+    # channels-last weights: the input batches are NHWC already (to_input's permuted view), and
+    # oneDNN / cuDNN convolve faster that way.
+    model = ConvVAE(model_config).to(device).to(memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     return _Run(model, optimizer, generator, EarlyStopping(config.patience))
 

@@ -110,8 +110,12 @@ class HTMapPanel:
         options: tuple[str, ...] = (NONE,)
         try:
             folder = self._folder()
+            # A job's result folder lies in the state folder: confined to itself (the default), a
+            # results folder to the data root (its files may link elsewhere inside it).
+            job = self._jobs.get(str(self.source.value))
+            files = None if job is not None else ConfinedFiles(self.context.data_root)
             if folder is not None:
-                options = tuple(str(s["inliers"]) for s in list_sets(folder, ConfinedFiles(self.context.data_root)) if s["loadable"]) or (NONE,)
+                options = tuple(str(s["inliers"]) for s in list_sets(folder, files) if s["loadable"]) or (NONE,)
         except OdovizError as e:
             self.status.content = f"HTMap: {self._message(e)}"
         self.result.options = options
