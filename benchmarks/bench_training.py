@@ -65,9 +65,10 @@ def bench_speed(args: argparse.Namespace) -> None:
     from odoviz_server.training.losses import batch_loss
     from odoviz_server.training.model import DescriptorNet
     from odoviz_server.training.params import ModelParams
-    from odoviz_server.training.torch_support import describe_device, pick_device
+    from odoviz_server.training.torch_support import describe_device, pick_device, set_threads
 
     device = pick_device(args.device)
+    set_threads(args.threads)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     print(f"machine: {machine()}; torch {torch.__version__}, {torch.get_num_threads()} threads; "
           f"device {describe_device(device)}")
@@ -153,7 +154,8 @@ def bench_quality(args: argparse.Namespace) -> None:
     params = TrainDescriptorParams(backbone="tiny", tiny_width=16, conv_blocks=1, block_channels=128,
                                    embedding_dim=64, image_width=160, image_height=120, epochs=args.epochs,
                                    lr=1e-3, lr_decay=0.98, device=args.device, eval_classes=40,
-                                   eval_per_class=6, workers=2, seed=0)
+                                   eval_per_class=6, workers=2, seed=0, test_fraction=args.test_fraction,
+                                   val_fraction=args.val_fraction, threads=args.threads)
     registry = build_registry()
     state = Path(tempfile.mkdtemp(prefix="odoviz-train-"))
     work = state / "jobs" / ("0" * 32) / "work"
@@ -235,6 +237,9 @@ def main() -> None:
     parser.add_argument("--data", default=None, help="demo data root (quality)")
     parser.add_argument("--minutes", type=float, default=4.0, help="training time budget (quality)")
     parser.add_argument("--epochs", type=int, default=40, help="most epochs (quality)")
+    parser.add_argument("--test-fraction", type=float, default=1 / 3, help="share of classes for test (quality)")
+    parser.add_argument("--val-fraction", type=float, default=0.33, help="share of the rest for validation")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: half the CPUs)")
     args = parser.parse_args()
     if args.what == "quality":
         if args.data is None:

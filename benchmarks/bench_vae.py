@@ -17,8 +17,10 @@ Run: ``python benchmarks/bench_vae.py [--runs 5] [--device cpu|cuda] [--threads 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import cv2
@@ -44,6 +46,17 @@ def synthetic_images(n: int, size: int = 64, seed: int = 0) -> np.ndarray:
     return np.stack([cv2.resize(s, (size, size), interpolation=cv2.INTER_CUBIC) for s in small])
 
 
+def timed(fn, runs: int, warmup: int, device):
+    """(wall times, CPU seconds of this process per timed call): on a machine shared with other work
+    the CPU time of a one-thread run is what the call costs an idle core."""
+    for _ in range(warmup):
+        fn()
+        syncer(device)()
+    cpu = time.process_time()
+    t = repeat(fn, runs, sync=syncer(device))
+    return t, (time.process_time() - cpu) / t.runs
+
+
 def syncer(device):
     """What makes a timed call wait for the device's queued work (nothing on the CPU)."""
     return torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
@@ -58,9 +71,10 @@ def bench_inference(device, batch: int, runs: int) -> None:
         for label, fn, n in (("fused encoder (VAEEncoder)", lambda: encoder(x), batch),
                              ("fused encoder (VAEEncoder)", lambda: encoder(one), 1),
                              ("unfused encode (ConvVAE.encode)", lambda: vae.encode(x), batch)):
-            t = repeat(fn, runs, warmup=2, sync=syncer(device))
+            t, cpu_s = timed(fn, runs, 2, device)
             line = (f"{label}, batch {n}: median {t.median_ms * 1e3 / n:.1f} µs per image "
-                    f"(min {t.min_ms * 1e3 / n:.1f}, max {t.max_ms * 1e3 / n:.1f}, {t.runs} runs)")
+                    f"(min {t.min_ms * 1e3 / n:.1f}, max {t.max_ms * 1e3 / n:.1f}, {t.runs} runs; "
+                    f"CPU {cpu_s * 1e6 / n:.1f} µs per image)")
             if n == batch and label.startswith("fused"):
                 line += f"; target <= 1000 µs: {'within' if t.median_ms / n <= 1.0 else 'OVER'}"
             print(line)
@@ -78,12 +92,13 @@ def bench_epoch(device, images: int, runs: int) -> None:
             return train_vae(data, split, VAEConfig(), LossConfig("dip_i", 10.0, 100.0), config, device=device,
                              workdir=run / "work", checkpoint=run / "checkpoint" / "last.pt")
 
-        t = repeat(one_epoch, runs, warmup=0, sync=syncer(device))
+        t, cpu_s = timed(one_epoch, runs, 0, device)
     loop_s = t.result["last"]["seconds"]
     print(f"one train_vae epoch, {images} training + {n_val} validation 64x64 images, batch 64, DIP-I: "
           f"median {t.median_s:.1f} s (min {t.min_ms / 1e3:.1f}, max {t.max_ms / 1e3:.1f}, {t.runs} runs; "
           f"target <= 60 s: {'within' if t.median_s <= 60 else 'OVER'}), of which the last run's "
-          f"train + validation + checkpoint {loop_s:.1f} s; {images / t.median_s:.0f} training images/s")
+          f"train + validation + checkpoint {loop_s:.1f} s; {images / t.median_s:.0f} training images/s; "
+          f"CPU {cpu_s:.1f} s per epoch")
 
 
 def bench_decode(images: int, runs: int) -> None:
@@ -114,7 +129,8 @@ def main() -> None:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     device = pick_device(args.device)
-    print(machine(), f"torch {torch.__version__}, device {describe_device(device)}")
+    print(machine(), f"torch {torch.__version__}, device {describe_device(device)}, "
+          f"load average {os.getloadavg()[0]:.1f} at the start")
     bench_inference(device, args.batch, args.runs)
     if not args.skip_epoch:
         bench_epoch(device, args.images, args.epoch_runs)

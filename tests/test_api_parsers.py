@@ -58,7 +58,8 @@ def test_one_parser(client: TestClient) -> None:
 
 def test_plugins_list(client: TestClient) -> None:
     plugins = {p["name"]: p for p in client.get("/api/plugins").json()}
-    assert plugins["tum"] == {"name": "tum", "source": "builtin", "provides": ["parser:tum"]}
+    assert plugins["tum"] == {"name": "tum", "source": "builtin", "provides": ["parser:tum"], "static_url": "",
+                              "page": ""}
     assert plugins["greeter"]["provides"] == ["router"] and plugins["greeter"]["source"].endswith("greeter.py")
 
 

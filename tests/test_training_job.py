@@ -134,7 +134,7 @@ def test_embed_writes_descriptors_that_the_review_and_htmap_read(setup, trained)
     params = HTMapParams.from_dict({"verification": False, "image_likelihood": "global"}, LAUNCH_DEFAULTS)
     mapped = run_htmap([str(root / p) for p in found.paths], descriptor={"name": "precomputed", "path": str(out)},
                        params=params, workdir=runner.state_dir / "htmap-check")
-    assert mapped["images"] == n if "images" in mapped else mapped
+    assert mapped["n_images"] == n and mapped["descriptor"]["name"] == "precomputed"
 
 
 def test_embed_needs_a_model(setup):
@@ -146,3 +146,27 @@ def test_embed_needs_a_model(setup):
     assert record.status == "failed" and "exactly one of" in (record.error or "")
     with pytest.raises(ConfError, match="params.batch_size"):
         runner.submit("embed", {"batch_size": 0}, {"trajectory": paths[0]})
+
+
+def test_a_cancelled_job_resumes_from_its_last_checkpoint(setup):
+    import time
+
+    from odoviz_server.training.checkpoints import load_checkpoint
+
+    runner, _, paths = setup
+    job = runner.submit("train_descriptor", {**TINY, "epochs": 500}, paths)
+    checkpoint = runner.job_dir(job.id) / "checkpoint" / "last.pt"
+    deadline = time.monotonic() + DEADLINE_S
+    while not (checkpoint.is_file() and load_checkpoint(checkpoint).epoch >= 1):
+        assert time.monotonic() < deadline and runner.get(job.id).status in ("queued", "running")
+        time.sleep(0.05)
+    runner.cancel(job.id)
+    assert runner.wait(job.id, timeout=DEADLINE_S, poll_s=0.05).status == "cancelled"
+    assert not (runner.job_dir(job.id) / "work").exists()  # the runner removed it; the checkpoint stays
+    done = load_checkpoint(checkpoint).epoch
+    resumed = run(runner, "train_descriptor", {**TINY, "epochs": done + 1, "resume_from": job.id}, paths)
+    assert resumed.summary["epochs"] == done + 1
+    curve = __import__("json").loads((runner.result_dir(resumed.id) / "curve.json").read_text())["curve"]
+    assert [c["epoch"] for c in curve] == list(range(done + 2))  # epoch 0 (untrained) to done + 1
+    steps = sorted(int(p.stem.split("_")[1]) for p in runner.result_dir(resumed.id).glob("distances_*.npz"))
+    assert steps == [c["step"] for c in curve] and steps[-1] == resumed.summary["steps"]

@@ -236,6 +236,10 @@ def test_resume_on_other_images_is_refused(tmp_path):
         train_vae(_images(30), (np.arange(24), np.arange(24, 30)), SMALL, LossConfig("dip_ii", 1.0, 1.0),
                   TrainConfig(epochs=2, batch_size=6), device=CPU, workdir=tmp_path / "c" / "work",
                   checkpoint=tmp_path / "c" / "checkpoint" / "last.pt", resume=old)
+    with pytest.raises(ConfError, match="split"):  # the same images, another validation set (seed)
+        train_vae(_images(), (np.arange(1, 19), np.array([0, 19, 20, 21, 22, 23])), SMALL,
+                  LossConfig("dip_ii", 1.0, 1.0), TrainConfig(epochs=2, batch_size=6), device=CPU,
+                  workdir=tmp_path / "c" / "work", checkpoint=tmp_path / "c" / "checkpoint" / "last.pt", resume=old)
 
 
 def test_cancel_stops_between_batches_and_keeps_the_last_checkpoint(tmp_path):

@@ -98,3 +98,11 @@ def test_the_hook_checks_its_argument() -> None:
     registry.add_viewer_panel(lambda context: None)  # type: ignore[arg-type,return-value]
     with pytest.raises(PluginError, match="two viewer panels"):
         registry.add_viewer_panel(lambda context: None)  # type: ignore[arg-type,return-value]
+
+
+def test_the_hook_checks_the_methods_of_the_published_protocol() -> None:
+    """The registry's class check (PANEL_METHODS) follows ``ViewerPanel``, the published interface."""
+    from odoviz_server.registry import PANEL_METHODS
+    from odoviz_server.viewer.extensions import ViewerPanel
+
+    assert set(PANEL_METHODS) == {name for name in vars(ViewerPanel) if not name.startswith("_")}

@@ -38,11 +38,15 @@ class Panel:
     def close(self):
         # A thread of the panel's own that needs the tab's lock must be able to finish.
         got = []
-        worker = threading.Thread(target=lambda: got.append(self.context.lock.acquire(timeout=2.0)))
+
+        def work():
+            got.append(self.context.lock.acquire(timeout=2.0))
+            if got[0]:
+                self.context.lock.release()
+
+        worker = threading.Thread(target=work)
         worker.start()
         worker.join()
-        if got[0]:
-            self.context.lock.release()
         HEARD.append(("close", got[0]))
 
 def register(registry):

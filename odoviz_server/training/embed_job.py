@@ -11,7 +11,6 @@ sampled as the viewer and the ``htmap`` job sample it (the parser's defaults unl
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -25,6 +24,7 @@ from odoviz_server.curation.exports import Traversal, export_path, write_export
 from odoviz_server.errors import ConfError, NotFoundError
 from odoviz_server.io.atomic import atomic_file
 from odoviz_server.model.pose_images import PoseImageRef, load_image, pose_image_ref
+from odoviz_server.model.thresholds import threshold_to_json
 from odoviz_server.paths import relative_to_root
 from odoviz_server.training import checkpoints as ck
 from odoviz_server.training.augment import resize
@@ -123,7 +123,7 @@ def run_embed(params: EmbedParams, trajectory: Path, model: Path | None, workdir
     return {"file": OUTPUT, "count": n, "dim": int(descriptors.shape[1]),
             "trajectory": relative_to_root(data_root, trajectory), "parser": loaded.parser.name,
             "camera": refs[0].camera, "every_m": every_m,
-            "every_deg": None if every_deg is None or math.isinf(every_deg) else every_deg,
+            "every_deg": None if every_deg is None else threshold_to_json(every_deg),
             "sampled_poses": None if params.all_poses else SAMPLED, "model": relative_to_root(state_dir, path)
             if Path(path).is_relative_to(state_dir) else relative_to_root(data_root, path),
             "model_info": info, "device": describe_device(device),

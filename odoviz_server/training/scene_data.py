@@ -7,7 +7,6 @@ turned into tensors batch by batch (``vae.to_input``).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -21,6 +20,7 @@ from odoviz_server.curation import pipelines as curation
 from odoviz_server.curation.exports import Traversal
 from odoviz_server.errors import ConfError
 from odoviz_server.model.pose_images import default_camera, load_image, pose_image_ref
+from odoviz_server.model.thresholds import threshold_to_json
 from odoviz_server.paths import relative_to_root
 
 Progress = Callable[[float, str], None]
@@ -75,7 +75,7 @@ def traversal_images(loaded: Any, data_root: Path, *, camera: str | None = None,
         kept = curation.sample(traversal, every_m, every_deg)
         indices = [int(i) for i in kept.indices]
         tau_d: float | None = kept.every_m
-        tau_theta: float | None = None if math.isinf(kept.every_deg) else kept.every_deg
+        tau_theta = threshold_to_json(kept.every_deg)
     else:
         indices, tau_d, tau_theta = list(range(len(loaded.trajectory))), None, None
     refs = [pose_image_ref(loaded, i, camera, data_root) for i in indices]

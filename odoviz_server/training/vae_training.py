@@ -10,6 +10,7 @@ the best model's reconstructions from μ).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import shutil
@@ -123,9 +124,17 @@ class _Run:
     curve: list[dict[str, Any]] = field(default_factory=list)
 
 
-def run_config(model: VAEConfig, loss: LossConfig, n_images: int, image_info: dict[str, Any]) -> dict[str, Any]:
-    """What a checkpoint records about the run; a resume must match its ``model``, ``loss`` and ``n_images``."""
-    return {"model": model.to_dict(), "loss": asdict(loss), "n_images": int(n_images), "data": dict(image_info)}
+def run_config(model: VAEConfig, loss: LossConfig, n_images: int, validation: np.ndarray,
+               image_info: dict[str, Any]) -> dict[str, Any]:
+    """What a checkpoint records about the run; a resume must match its ``model``, ``loss``,
+    ``n_images`` and ``split`` (a digest of the validation indices: same seed and fraction)."""
+    digest = hashlib.sha1(np.asarray(validation, np.int64).tobytes()).hexdigest()[:16]
+    return {"model": model.to_dict(), "loss": asdict(loss), "n_images": int(n_images), "split": digest,
+            "data": dict(image_info)}
+
+
+#: The entries of :func:`run_config` a resumed run must share with the checkpoint's.
+RESUME_KEYS = ("model", "loss", "n_images", "split")
 
 
 def train_vae(images: np.ndarray, split: tuple[np.ndarray, np.ndarray], model_config: VAEConfig,
@@ -151,7 +160,7 @@ def train_vae(images: np.ndarray, split: tuple[np.ndarray, np.ndarray], model_co
     hooks = hooks or TrainHooks()
     train_idx, val_idx = (np.asarray(s, np.int64) for s in split)
     _check_inputs(images, train_idx, val_idx, model_config)
-    info = run_config(model_config, loss_config, len(images), image_info or {})
+    info = run_config(model_config, loss_config, len(images), val_idx, image_info or {})
     run = _new_run(model_config, config, device)
     best_path = Path(checkpoint).parent / BEST_FILE
     if resume is not None:
@@ -201,10 +210,11 @@ def _new_run(model_config: VAEConfig, config: TrainConfig, device: Any) -> _Run:
 def _resume(run: _Run, checkpoint: Checkpoint, best: Path | None, info: dict[str, Any], best_path: Path,
             patience: int) -> None:
     """Load ``checkpoint`` into ``run`` after checking it was made on the same model, loss and images."""
-    for key in ("model", "loss", "n_images"):
+    for key in RESUME_KEYS:
         if checkpoint.config.get(key) != info[key]:
             raise ConfError(f"resume_from: the earlier job's {key} was {checkpoint.config.get(key)!r}, this job's is "
-                            f"{info[key]!r}; resume with the same parameters and traversals")
+                            f"{info[key]!r}; resume with the same parameters (seed and validation_fraction too) "
+                            f"and traversals")
     resume_into(checkpoint, model=run.model, optimizer=run.optimizer, generator=run.generator)
     run.epoch, run.step, run.curve = checkpoint.epoch, checkpoint.step, list(checkpoint.curve)
     run.stopper = EarlyStopping.from_state(patience, checkpoint.extra["early_stopping"])

@@ -89,20 +89,21 @@ class Session:
         self._last_marker_pick = 0.0
         self.builtin_panels: dict[str, ViewerPanel] = {}
         self.plugin_panels: dict[str, ViewerPanel] = {}
-        panels = self._panel_context()
-        # The folders in the order the GUI shows them; each is a ViewerPanel of the same context.
-        self.data = DataPanel(panels, sorted(context.registry.parsers))
-        self.time = TimePanel(panels)
-        self.sampling = SamplingPanel(panels)
-        self.selection = SelectionPanel(panels, context.tiles, context.tile_attribution)
-        self.offsets_panel = OffsetsPanel(panels)
-        self.scene_panel = ScenePanel(panels)
-        self.curation = CurationPanel(panels)
+        shared = self._panel_context()
+        # The folders in the order the GUI shows them, each a ViewerPanel of the one context plugins get.
+        self.data = DataPanel(shared, sorted(context.registry.parsers))
+        self.time = TimePanel(shared)
+        self.sampling = SamplingPanel(shared)
+        self.selection = SelectionPanel(shared, context.tiles, context.tile_attribution)
+        self.offsets_panel = OffsetsPanel(shared)
+        self.scene_panel = ScenePanel(shared)
+        self.curation = CurationPanel(shared)
         client.scene.on_click()(self._scene_click)
+        # Shaders compile while the user browses the data root, not after the first Load (layers.warm_up).
         self._warm_up = warm_up(client.scene)
-        self.animate = AnimatePanel(panels)
-        self.plugin_panels = start_panels(context.registry.viewer_panels, panels)
-        self.state_panel = StatePanel(panels)
+        self.animate = AnimatePanel(shared)
+        self.plugin_panels = start_panels(context.registry.viewer_panels, shared)
+        self.state_panel = StatePanel(shared)
         self.builtin_panels.update({
             "data": self.data, "time": self.time, "sampling": self.sampling, "selection": self.selection,
             "offsets": self.offsets_panel, "scene": self.scene_panel, "curation": self.curation,

@@ -107,7 +107,8 @@ class RetrievalPanel:
 
     def close(self) -> None:
         self._stop()
-        self._remove()
+        with self.context.lock:  # close() comes without the tab's lock; a redraw may be running
+            self._remove()
 
     def _remove(self) -> None:
         for node in self._nodes:
