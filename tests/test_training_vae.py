@@ -26,7 +26,14 @@ from odoviz_server.training.dip import (  # noqa: E402
     vae_loss,
 )
 from odoviz_server.training.scene_data import split_indices  # noqa: E402
-from odoviz_server.training.vae import ConvVAE, VAEConfig, VAEEncoder, load_vae, save_vae  # noqa: E402
+from odoviz_server.training.vae import (  # noqa: E402
+    ConvVAE,
+    Im2colConv,
+    VAEConfig,
+    VAEEncoder,
+    load_vae,
+    save_vae,
+)
 from odoviz_server.training.vae_training import (  # noqa: E402
     BEST_FILE,
     EarlyStopping,
@@ -139,14 +146,18 @@ def test_bad_sizes_are_refused():
         VAEConfig(image_size=96)
 
 
-def test_the_fused_encoder_gives_mu():
-    vae = ConvVAE(VAEConfig(width=4))
-    vae.train()(torch.rand(8, 3, 64, 64))  # moves BatchNorm's running statistics off their defaults
+@pytest.mark.parametrize("size, im2col", [(64, 2), (128, 1)])
+def test_the_fused_encoder_gives_mu(size, im2col):
+    vae = ConvVAE(VAEConfig(image_size=size, width=4))
+    vae.train()(torch.rand(8, 3, size, size))  # moves BatchNorm's running statistics off their defaults
     vae.eval()
-    x = torch.rand(3, 3, 64, 64)
+    x = torch.rand(3, 3, size, size)
+    encoder = VAEEncoder(vae)
     with torch.no_grad():
-        assert torch.allclose(VAEEncoder(vae)(x), vae.encode(x)[0], atol=1e-5)
-    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in VAEEncoder(vae).modules())
+        assert torch.allclose(encoder(x), vae.encode(x)[0], atol=1e-5)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in encoder.modules())
+    # the blocks with outputs of at most 2×2 pixels run as one matrix product (im2col)
+    assert sum(isinstance(m, Im2colConv) for m in encoder.encoder) == im2col
 
 
 def test_weights_file_round_trip(tmp_path):

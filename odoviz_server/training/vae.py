@@ -131,9 +131,44 @@ class ConvVAE(nn.Module):
         return self.decode(z), mu, logvar
 
 
+class Im2colConv(nn.Module):
+    """A Conv2d computed as one matrix product over unfolded patches (im2col): the same numbers as
+    the convolution it is made from, faster on a CPU where the output map is tiny and the channels
+    many (the last encoder blocks: 2×2 and 1×1 outputs of 512 and 1024 channels), since direct
+    convolution kernels are tuned for large maps."""
+
+    def __init__(self, conv: nn.Conv2d) -> None:
+        super().__init__()
+        if isinstance(conv.padding, str):
+            raise ConfError(f"Im2colConv needs numeric padding, got {conv.padding!r}")
+        self.kernel: tuple[int, int] = (int(conv.kernel_size[0]), int(conv.kernel_size[1]))
+        self.stride: tuple[int, int] = (int(conv.stride[0]), int(conv.stride[1]))
+        self.padding: tuple[int, int] = (int(conv.padding[0]), int(conv.padding[1]))
+        # (C_in·k·k, C_out), in the order F.unfold lays out a patch.
+        self.weight = nn.Parameter(conv.weight.detach().reshape(conv.out_channels, -1).t().contiguous(),
+                                   requires_grad=False)
+        bias = conv.bias.detach().clone() if conv.bias is not None else torch.zeros(conv.out_channels)
+        self.bias = nn.Parameter(bias, requires_grad=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(B, C_out, H', W') (a channels-last view) of ``x`` (B, C_in, H, W)."""
+        b, _, h, w = x.shape
+        ho = (h + 2 * self.padding[0] - self.kernel[0]) // self.stride[0] + 1
+        wo = (w + 2 * self.padding[1] - self.kernel[1]) // self.stride[1] + 1
+        cols = nn.functional.unfold(x, self.kernel, padding=self.padding, stride=self.stride)  # (B, C·k·k, H'·W')
+        out = torch.addmm(self.bias, cols.transpose(1, 2).reshape(b * ho * wo, -1), self.weight)
+        return out.view(b, ho, wo, -1).permute(0, 3, 1, 2)
+
+
+#: The deployed encoder computes blocks whose output side is at most this many pixels with :class:`Im2colConv`.
+IM2COL_MAX_SIDE = 2
+
+
 class VAEEncoder(nn.Module):
     """The deployed descriptor: the encoder and the μ head only, in eval mode, with each
-    Conv2d + BatchNorm pair folded into one Conv2d (the thesis fuses them at deployment)."""
+    Conv2d + BatchNorm pair folded into one Conv2d (the thesis fuses them at deployment), the
+    convolutions run channels-last, and the blocks with tiny outputs as :class:`Im2colConv`. It
+    gives μ of the training network in eval mode, to float precision."""
 
     def __init__(self, vae: ConvVAE) -> None:
         super().__init__()
@@ -141,16 +176,19 @@ class VAEEncoder(nn.Module):
         fused: list[nn.Module] = []
         was_training = vae.training
         vae.eval()
+        side = vae.config.image_size
         for i, layer in enumerate(layers):
             if isinstance(layer, nn.BatchNorm2d):
                 continue
             if isinstance(layer, nn.Conv2d) and i + 1 < len(layers) and isinstance(layers[i + 1], nn.BatchNorm2d):
-                fused.append(torch.nn.utils.fusion.fuse_conv_bn_eval(layer, layers[i + 1]))  # type: ignore[arg-type]
+                conv = torch.nn.utils.fusion.fuse_conv_bn_eval(layer, layers[i + 1])  # type: ignore[arg-type]
+                side //= 2
+                fused.append(Im2colConv(conv) if side <= IM2COL_MAX_SIDE else conv)
             else:
                 fused.append(layer)
         vae.train(was_training)
         # channels-last (NHWC) convolutions: oneDNN and cuDNN run them faster, the 3-channel first
-        # layer by about 10× on a CPU (docs/scene_descriptors.md, "Performance").
+        # layer by several times on a CPU.
         self.encoder = nn.Sequential(*fused).to(memory_format=torch.channels_last)
         self.fc_mu = vae.fc_mu
         self.config = vae.config
