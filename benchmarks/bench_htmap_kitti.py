@@ -29,8 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_parse import DEFAULT_DATA  # noqa: E402
 from timing import machine, repeat  # noqa: E402
 
+from odoviz_server.htmap.htmap_params import LAUNCH_DEFAULTS  # noqa: E402
 from odoviz_server.htmap.mapper import STAGES  # noqa: E402
-from odoviz_server.htmap.params import LAUNCH_DEFAULTS  # noqa: E402
 from odoviz_server.htmap.pipeline import run_htmap  # noqa: E402
 from odoviz_server.htmap.simulate import kitti_descriptors  # noqa: E402
 

@@ -29,8 +29,8 @@ from timing import machine, repeat  # noqa: E402
 
 from odoviz_server.htmap.evaluate import location_stats, recall_at_100_precision  # noqa: E402
 from odoviz_server.htmap.groundtruth import read_gt_csv  # noqa: E402
+from odoviz_server.htmap.htmap_params import LAUNCH_DEFAULTS, HTMapParams  # noqa: E402
 from odoviz_server.htmap.mapper import STAGES, MappingResult, run_mapping  # noqa: E402
-from odoviz_server.htmap.params import LAUNCH_DEFAULTS, HTMapParams  # noqa: E402
 from odoviz_server.htmap.records import ImageRecord  # noqa: E402
 from odoviz_server.htmap.simulate import fourier_features, kitti_descriptors  # noqa: E402
 

@@ -14,8 +14,8 @@ import pytest
 
 from odoviz_server.errors import ConfError
 from odoviz_server.htmap.binary_index import knn2_hamming
+from odoviz_server.htmap.htmap_params import HTMapParams
 from odoviz_server.htmap.mapper import HTMapper, MappingCancelled, run_mapping, run_sweep
-from odoviz_server.htmap.params import HTMapParams
 from odoviz_server.htmap.records import ImageRecord
 from odoviz_server.htmap.results import load_result, read_times, result_path
 from odoviz_server.htmap.trace import read_trace, trace_path

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from odoviz_server.errors import ConfError
-from odoviz_server.htmap.params import CODE_DEFAULTS, LAUNCH_DEFAULTS, PRESETS, HTMapParams
+from odoviz_server.htmap.htmap_params import CODE_DEFAULTS, LAUNCH_DEFAULTS, PRESETS, HTMapParams
 
 
 def test_presets_hold_the_reference_values() -> None:

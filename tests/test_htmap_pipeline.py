@@ -22,8 +22,8 @@ from odoviz_server.curation.exports import Traversal
 from odoviz_server.curation.pipelines import sample
 from odoviz_server.errors import ConfError, ParseError
 from odoviz_server.htmap.groundtruth import read_gt_csv
+from odoviz_server.htmap.htmap_params import LAUNCH_DEFAULTS
 from odoviz_server.htmap.mapper import MappingCancelled
-from odoviz_server.htmap.params import LAUNCH_DEFAULTS
 from odoviz_server.htmap.pipeline import SpilledRecords, run_htmap
 from odoviz_server.htmap.records import ImageRecord
 from odoviz_server.htmap.results import find_result_sets, load_result, read_times

@@ -1,6 +1,6 @@
 """The htmap job kind (plugins/htmap/job_kind.py) end to end on the demo's rendered images: submitted
 through /api/jobs, run in a worker process, its HTMap files in the result folder; shown by the
-plugin's HTMap folder (panel.py) on the trajectory it was computed for; started from its Run HTMap
+plugin's HTMap folder (htmap_panel.py) on the trajectory it was computed for; started from its Run HTMap
 sub-folder (run_folder.py) with its progress bar. The demo run 2014-11-14-12-05-31 revisits its start (sampled
 images 126–154 see again what 20–50 saw), so loops are expected there."""
 

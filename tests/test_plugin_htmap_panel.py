@@ -1,4 +1,4 @@
-"""The htmap plugin's viewer panel (plugins/htmap/panel.py, the **HTMap** folder) on the real
+"""The htmap plugin's viewer panel (plugins/htmap/htmap_panel.py, the **HTMap** folder) on the real
 result set and the real RobotCar run it belongs to, with a stand-in client: it draws the locations
 and loops, follows time on z and resampling, clears, and shows errors in its markdown."""
 

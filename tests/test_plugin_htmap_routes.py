@@ -1,4 +1,4 @@
-"""The htmap plugin's API (plugins/htmap/routes.py) on the real result set and the real RobotCar run
+"""The htmap plugin's API (plugins/htmap/htmap_routes.py) on the real result set and the real RobotCar run
 it belongs to (checked against a hand parse of the files), the evaluation on a generated run with a
 generated ground truth, and typed 4xx errors that leave the server serving."""
 

@@ -19,7 +19,7 @@ from test_images import blocks_rgb, mosaic
 from odoviz_server.app import create_app
 from odoviz_server.model.memo import Memo
 from odoviz_server.registry import build_registry
-from odoviz_server.review import service as svc
+from odoviz_server.review import review_service as svc
 from odoviz_server.review.metrics import epoch_metrics
 from odoviz_server.review.readers import anchor_top_k, find_epochs, load_epoch, load_image_index
 from odoviz_server.settings import Settings

@@ -128,7 +128,7 @@ def test_embed_writes_descriptors_that_the_review_and_htmap_read(setup, trained)
     assert np.allclose(htmap.describe(None, name=str(root / first)), found.descriptors[0])
     assert record.summary["model_s_per_image"] > 0 and record.summary["decode_resize_s_per_image"] > 0
     # HTMap maps the same sampled images with these descriptors (precomputed, looked up by path).
-    from odoviz_server.htmap.params import LAUNCH_DEFAULTS, HTMapParams
+    from odoviz_server.htmap.htmap_params import LAUNCH_DEFAULTS, HTMapParams
     from odoviz_server.htmap.pipeline import run_htmap
 
     params = HTMapParams.from_dict({"verification": False, "image_likelihood": "global"}, LAUNCH_DEFAULTS)

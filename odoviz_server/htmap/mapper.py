@@ -32,9 +32,9 @@ import numpy as np
 from odoviz_server.errors import ConfError, OdovizError
 from odoviz_server.htmap.bayes import BayesFilter
 from odoviz_server.htmap.binary_index import Knn2, _Grow
+from odoviz_server.htmap.htmap_params import LAUNCH_DEFAULTS, HTMapParams
 from odoviz_server.htmap.location import Location
 from odoviz_server.htmap.loops import Loops
-from odoviz_server.htmap.params import LAUNCH_DEFAULTS, HTMapParams
 from odoviz_server.htmap.records import ImageRecord
 
 Distance = Callable[[np.ndarray, np.ndarray], np.ndarray]

@@ -37,10 +37,10 @@ from odoviz_server.htmap.describe import DescribeConf, iter_describe
 from odoviz_server.htmap.evaluate import evaluate_loops, fplc, location_stats, recall_at_100_precision
 from odoviz_server.htmap.global_descriptors import GlobalDescriptor, make_global_descriptor
 from odoviz_server.htmap.groundtruth import read_ground_truth
+from odoviz_server.htmap.htmap_params import HTMapParams
 from odoviz_server.htmap.local_features import LocalFeatureConf
 from odoviz_server.htmap.loops import Loops
 from odoviz_server.htmap.mapper import STAGES, MappingCancelled, MappingResult, run_mapping
-from odoviz_server.htmap.params import HTMapParams
 from odoviz_server.htmap.records import ImageRecord
 from odoviz_server.htmap.verify import knn2_hamming, verify_records
 from odoviz_server.io.atomic import write_atomic

@@ -11,9 +11,9 @@ The algorithms, the file formats and what the API and the panel share are the co
 
 from __future__ import annotations
 
+from odoviz_server.plugins.htmap.htmap_panel import HTMapPanel
+from odoviz_server.plugins.htmap.htmap_routes import router
 from odoviz_server.plugins.htmap.job_kind import HTMapKind
-from odoviz_server.plugins.htmap.panel import HTMapPanel
-from odoviz_server.plugins.htmap.routes import router
 from odoviz_server.registry import Registry
 
 

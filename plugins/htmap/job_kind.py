@@ -107,7 +107,7 @@ def mapping_params(params: HTMapJobParams) -> Any:
     """The HTMapParams of a job: the preset with the overrides (and ``verification``) applied.
     Without verification there are no local features, so images are scored by their global
     descriptors (``image_likelihood='global'``, docs/htmap_mapper.md) unless the overrides say otherwise."""
-    from odoviz_server.htmap.params import CODE_DEFAULTS, LAUNCH_DEFAULTS, HTMapParams
+    from odoviz_server.htmap.htmap_params import CODE_DEFAULTS, LAUNCH_DEFAULTS, HTMapParams
 
     base = LAUNCH_DEFAULTS if params.preset == "launch" else CODE_DEFAULTS
     implied: dict[str, Any] = {"verification": params.verification}

@@ -13,10 +13,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from odoviz_server.plugins.retrieval_review.panel import RetrievalPanel
-from odoviz_server.plugins.retrieval_review.routes import make_router
+from odoviz_server.plugins.retrieval_review.review_panel import RetrievalPanel
+from odoviz_server.plugins.retrieval_review.review_routes import make_router
 from odoviz_server.registry import Registry
-from odoviz_server.review.service import ReviewStore
+from odoviz_server.review.review_service import ReviewStore
 
 #: The review page's files (HTML, ES modules, CSS), served under /plugins/retrieval_review/.
 STATIC = Path(__file__).parent / "static"

@@ -5,7 +5,7 @@ Image i of a result is sampled pose i (docs/htmap.md, "Result files"), so the lo
 at ``layer.positions[layer.sampled]`` (a bit larger than the trajectory's points, so they sit on
 top) and each loop as a segment between its two sampled poses. Time on z and offsets move both
 (:meth:`HTMapPanel.redraw`); removing the layer, or resampling it to another count, clears them.
-The maths and the file reading are ``odoviz_server.htmap`` (through ``htmap/service.py``, as the API
+The maths and the file reading are ``odoviz_server.htmap`` (through ``htmap/overlay_service.py``, as the API
 uses them); errors go to the folder's markdown, never into viser.
 
 *Source* picks where the result comes from: the *Results folder* of the data root, or a finished
@@ -25,7 +25,7 @@ import numpy as np
 from odoviz_server.errors import OdovizError
 from odoviz_server.htmap.evaluate import DEFAULT_MARGIN, DEFAULT_T_CI
 from odoviz_server.htmap.overlay import LOOP_RGB
-from odoviz_server.htmap.service import (
+from odoviz_server.htmap.overlay_service import (
     OverlayAnswer,
     compute_overlay,
     discover_folders,

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from odoviz_server.review import service as svc
+from odoviz_server.review import review_service as svc
 from odoviz_server.viewer.extensions import PanelContext, set_value
 
 NAME = "retrieval_review"

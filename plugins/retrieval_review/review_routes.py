@@ -1,8 +1,8 @@
 """The review plugin's API, mounted under ``/api/plugins/retrieval_review/`` (docs/review.md).
 
-Thin edges over ``odoviz_server.review.service``: form (a) reads a folder of ``distances_*.npz``
+Thin edges over ``odoviz_server.review.review_service``: form (a) reads a folder of ``distances_*.npz``
 epochs, form (b) computes the exact top-k of two descriptor files and keeps it in this app's
-:class:`~odoviz_server.review.service.ReviewStore` (shared with the viewer panel).
+:class:`~odoviz_server.review.review_service.ReviewStore` (shared with the viewer panel).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from odoviz_server.errors import NotFoundError
 from odoviz_server.io.confined import ConfinedFiles
 from odoviz_server.model.trajectory_store import LoadedTrajectory, TrajectoryStore, stamp
 from odoviz_server.paths import resolve_in_root
-from odoviz_server.review import service as svc
+from odoviz_server.review import review_service as svc
 from odoviz_server.review.topk import DEFAULT_MAX_BYTES
 
 TRAJECTORY_ID = re.compile(r"^[0-9a-f]{16}$")

@@ -16,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from odoviz_server.api.deps import MemoDep, SettingsDep, StoreDep
 from odoviz_server.curation.pipelines import Sampling, sampled
 from odoviz_server.htmap.evaluate import DEFAULT_MARGIN, DEFAULT_T_CI
-from odoviz_server.htmap.service import (
+from odoviz_server.htmap.overlay_service import (
     DISCOVER_MAX_DEPTH,
     DISCOVER_MAX_DIRS,
     answer_json,
