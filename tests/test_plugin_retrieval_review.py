@@ -1,12 +1,16 @@
 """The retrieval_review plugin: its API on the real epochs, the data-root image endpoint (thumbnails,
-placeholders, Bayer), hostile and broken inputs, form (b) end to end on generated descriptors, and its
-viewer panel on the stand-in client of test_viewer_offsets_panel.py."""
+placeholders, Bayer), hostile and broken inputs, form (b) end to end on generated descriptors, its
+viewer panel on the stand-in client of test_viewer_offsets_panel.py, and the review of training jobs
+(finished, running, cancelled; ids that are not jobs) run through the job runner."""
 
 from __future__ import annotations
 
+import json
 import shutil
+import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -278,3 +282,120 @@ def test_folder_memo_follows_file_stamps(shared_data: Path, tmp_path: Path) -> N
     assert svc.load_folder(memo, folder) is first and first.index is None
     shutil.copy(shared_data / FOLDER / "distances_1490.npz", folder / "distances_1490.npz")
     assert [e.epoch for e in svc.load_folder(memo, folder).epochs] == [50, 1490]
+
+
+# -- a training job's review (train_descriptor through the runner) -------------------------------
+TINY_TRAIN = {"backbone": "tiny", "tiny_width": 4, "conv_blocks": 1, "block_channels": 8, "embedding_dim": 8,
+              "image_width": 32, "image_height": 32, "g_plus": 2, "g_minus": 1, "L": 4, "n_s": 2,
+              "test_fraction": 0.2, "val_fraction": 0.25, "eval_classes": 8, "eval_per_class": 2,
+              "device": "cpu", "threads": 1}
+JOB_DEADLINE_S = 300
+
+
+def wait_job(client: TestClient, job_id: str, done: Any) -> dict[str, Any]:
+    """Poll the job's record until ``done(record)``; fails past the deadline (never a timing threshold)."""
+    deadline = time.monotonic() + JOB_DEADLINE_S
+    while True:
+        record = client.get(f"/api/jobs/{job_id}").json()
+        if done(record):
+            return record
+        assert time.monotonic() < deadline, record
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def training(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[TestClient, Path, dict[str, Any], str]]:
+    """An app on a tiny synthetic route with a finished 2-epoch train_descriptor job (``record``) and
+    a second one still running (``running_id``; it runs 500 epochs until a test cancels it)."""
+    pytest.importorskip("torch")
+    from odoviz_server.training.synthetic import write_route
+
+    root = tmp_path_factory.mktemp("route")
+    paths = write_route(root)
+    settings = Settings(data_root=root, state_dir=tmp_path_factory.mktemp("jobs-state"), tile_url=None)
+    with TestClient(create_app(settings, build_registry(use_entry_points=False)),
+                    raise_server_exceptions=False) as client:
+        ids = [client.post("/api/jobs", json={"kind": "train_descriptor", "params": {**TINY_TRAIN, "epochs": epochs},
+                                              "inputs": paths}).json()["id"] for epochs in (2, 500)]
+        record = wait_job(client, ids[0], lambda r: r["status"] not in ("queued", "running"))
+        assert record["status"] == "succeeded", record
+        yield client, settings.state_dir, record, ids[1]
+        client.post(f"/api/jobs/{ids[1]}/cancel")
+        wait_job(client, ids[1], lambda r: r["status"] not in ("queued", "running"))
+
+
+def test_a_finished_job_opens_in_the_review(training: tuple[TestClient, Path, dict[str, Any], str]) -> None:
+    client, state, record, _ = training
+    job = record["id"]
+    entries = [e for e in client.get(f"{API}/discover").json()["jobs"] if e["job"] == job]
+    assert [(e["set"], e["kind"], e["status"], e["epoch_files"]) for e in entries] == \
+        [("val", "train_descriptor", "succeeded", 3), ("test", "train_descriptor", "succeeded", 1)]
+    assert job[:8] in entries[0]["label"] and "succeeded" in entries[0]["label"]
+    info = client.get(f"{API}/folder", params={"job": job}).json()
+    assert [e["epoch"] for e in info["epochs"]] == [0, 4, 8] and info["has_data_json"]  # steps of each evaluation
+    assert info["job"] == job and info["set"] == "val" and info["job_record"]["status"] == "succeeded"
+    assert state.as_posix() not in str(info)  # answers never name where the server keeps its state
+    result = state / record["result_path"]
+    metrics = client.get(f"{API}/metrics", params={"job": job, "k_max": 5}).json()["epochs"]
+    assert metrics == [epoch_metrics(load_epoch(p), 5) for p in find_epochs(result)]
+    # The job's own curve scored the very same files.
+    curve = json.loads((result / "curve.json").read_text())["curve"]
+    assert [m["recall_at_k"][0] for m in metrics] == pytest.approx([c["val"]["recall@1"] for c in curve])
+    table = client.get(f"{API}/table", params={"job": job, "epoch": 8, "k": 3}).json()
+    epoch = load_epoch(result / "distances_000008.npz")
+    assert len(table["rows"]) == epoch.size and all(len(row["items"]) == 3 for row in table["rows"])
+    index = load_image_index(result / "data.json")
+    for row in table["rows"][:5]:  # data.json names data-root images: they open through /api/images
+        assert row["src"] == row["path"] == index[row["label"]][row["image_index"]]
+        assert client.get(f"/api/images/{row['src']}", params={"placeholder": False}).status_code == 200
+    test_set = client.get(f"{API}/folder", params={"job": job, "set": "test"}).json()
+    assert [e["epoch"] for e in test_set["epochs"]] == [8]
+
+
+def test_a_running_job_shows_its_evaluations_so_far(training: tuple[TestClient, Path, dict[str, Any], str]) -> None:
+    client, state, _, job = training
+    work = state / "jobs" / job / "work"
+    wait_job(client, job, lambda r: r["status"] == "running" and (work / "distances_000004.npz").is_file())
+    (entry,) = [e for e in client.get(f"{API}/discover").json()["jobs"] if e["job"] == job]
+    assert entry["status"] == "running" and entry["set"] == "val" and "running" in entry["label"]
+    info = client.get(f"{API}/folder", params={"job": job}).json()
+    assert info["job_record"]["status"] == "running" and [e["epoch"] for e in info["epochs"]][:2] == [0, 4]
+    assert client.get(f"{API}/table", params={"job": job, "epoch": 4, "k": 2}).status_code == 200
+    # Cancelled, its work folder goes; the review reads the mirror beside its checkpoint.
+    client.post(f"/api/jobs/{job}/cancel")
+    wait_job(client, job, lambda r: r["status"] == "cancelled")
+    assert not work.exists()
+    info = client.get(f"{API}/folder", params={"job": job}).json()
+    assert info["job_record"]["status"] == "cancelled" and [e["epoch"] for e in info["epochs"]][:2] == [0, 4]
+
+
+def test_job_reviews_refuse_what_is_not_a_job(training: tuple[TestClient, Path, dict[str, Any], str]) -> None:
+    client, state, record, _ = training
+    for bad in ("0" * 32, "../../etc", record["id"][:8], record["id"] + "/..", "%2e%2e"):
+        for route in ("folder", "metrics"):
+            r = client.get(f"{API}/{route}", params={"job": bad})
+            assert r.status_code == 404 and r.json()["error"] == "NotFoundError", (bad, r.text)
+    r = client.get(f"{API}/folder", params={"job": record["id"], "set": "../work"})
+    assert r.status_code == 404 and "sets: val, test" in r.json()["message"]
+    r = client.get(f"{API}/folder", params={"job": record["id"], "folder": "kitti"})
+    assert r.status_code == 422 and "exactly one of" in r.json()["message"]
+    assert client.get(f"{API}/folder").status_code == 422
+    # A job without review files (an embed job that failed at once) is a 404 naming it.
+    failed = client.post("/api/jobs", json={"kind": "embed", "params": {"device": "cpu"},
+                                            "inputs": {"trajectory": "kitti/poses/00.txt"}}).json()["id"]
+    wait_job(client, failed, lambda r: r["status"] == "failed")
+    r = client.get(f"{API}/folder", params={"job": failed})
+    assert r.status_code == 404 and "no review files" in r.json()["message"]
+    assert failed not in {e["job"] for e in client.get(f"{API}/discover").json()["jobs"]}
+    # A planted link out of the job's folder is refused by the confined opener, never read.
+    outside = state.parent / "outside.npz"
+    shutil.copy(state / record["result_path"] / "distances_000000.npz", outside)
+    link = state / record["result_path"] / "distances_000099.npz"
+    link.symlink_to(outside)
+    try:
+        r = client.get(f"{API}/folder", params={"job": record["id"]})
+        assert r.status_code == 403 and r.json()["error"] == "PathError" and "outside.npz" not in r.text
+        found = client.get(f"{API}/discover")  # the discovery leaves that job out and goes on
+        assert found.status_code == 200 and record["id"] not in {e["job"] for e in found.json()["jobs"]}
+    finally:
+        link.unlink()

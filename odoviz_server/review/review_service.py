@@ -159,10 +159,11 @@ def folder_metrics(memo: Memo, folder: Path, k_max: int, keep_twins: bool,
     return memo.get(key, lambda: [epoch_metrics(e, k_max, keep_twins=keep_twins) for e in f.epochs])
 
 
-def resolve_image(root: Path, base: Path, stored: str) -> str | None:
+def resolve_image(root: Path, base: Path | None, stored: str) -> str | None:
     """The data-root path of an image named ``stored`` in a file of folder ``base`` (see the module
-    docstring), or None when it would leave the data root."""
-    rel_base = relative_to_root(root, base)
+    docstring; ``base`` None: a folder outside the data root, e.g. a job's, whose paths are read
+    relative to the data root only), or None when it would leave the data root."""
+    rel_base = "." if base is None else relative_to_root(root, base)
     candidates = ([str(PurePosixPath(rel_base) / stored)] if rel_base not in (".", "") else []) + [stored]
     fallback: str | None = None
     for cand in candidates:
@@ -176,8 +177,10 @@ def resolve_image(root: Path, base: Path, stored: str) -> str | None:
     return fallback
 
 
-def epoch_table(root: Path, f: Folder, number: int, k: int, keep_twins: bool) -> dict[str, Any]:
-    """The review table of one epoch: one row per anchor slot with its first ``k`` ranked items.
+def epoch_table(root: Path, f: Folder, number: int, k: int, keep_twins: bool,
+                in_data_root: bool = True) -> dict[str, Any]:
+    """The review table of one epoch: one row per anchor slot with its first ``k`` ranked items
+    (``in_data_root`` False: the folder is a job's, its data.json names data-root paths only).
 
     Returns:
         ``{"epoch", "k", "keep_twins", "batch_size", "rows": [{"anchor", "label", "image_index",
@@ -195,7 +198,7 @@ def epoch_table(root: Path, f: Folder, number: int, k: int, keep_twins: bool) ->
             return None, None
         stored = f.index[label][idx]
         if stored not in srcs:
-            srcs[stored] = resolve_image(root, f.path, stored)
+            srcs[stored] = resolve_image(root, f.path if in_data_root else None, stored)
         return stored, srcs[stored]
 
     rows = []
@@ -210,6 +213,60 @@ def epoch_table(root: Path, f: Folder, number: int, k: int, keep_twins: bool) ->
         path, src = image(label, idx)
         rows.append({"anchor": a, "label": label, "image_index": idx, "path": path, "src": src, "items": items})
     return {"epoch": e.epoch, "k": k, "keep_twins": keep_twins, "batch_size": e.size, "rows": rows}
+
+
+# -- a job's review files --------------------------------------------------------------------------
+#: Review sets of a job: the evaluations of its own folder (validation) and of its ``test/`` subfolder.
+JOB_SETS = {"val": "", "test": "test"}
+
+
+@dataclass(frozen=True)
+class JobReview:
+    """Where one job's review files are: ``base`` (inside ``job_dir``) and the sets found in it.
+
+    Attributes:
+        job_dir: the job's folder ``state_dir/jobs/<id>/``; every file is read through ``files``,
+            an opener confined to it.
+        base: the folder holding the epochs: the result of a succeeded job, else the work folder of a
+            running (or failed) one, else the mirror beside its checkpoint (``checkpoint/review/``: the
+            runner deletes a cancelled job's work folder, docs/training.md).
+        sets: names of :data:`JOB_SETS` whose folder holds ``distances_*.npz`` (``val`` first).
+    """
+
+    job_dir: Path
+    base: Path
+    sets: tuple[str, ...]
+    files: ConfinedFiles
+
+    def folder(self, name: str) -> Path:
+        """The folder of set ``name``; NotFoundError naming the sets there are."""
+        if name not in self.sets:
+            raise NotFoundError(f"job {self.job_dir.name} has no review set {name!r} "
+                                f"(sets: {', '.join(self.sets) or 'none'})")
+        return self.base / JOB_SETS[name]
+
+
+def _has_epochs(folder: Path, files: ConfinedFiles) -> bool:
+    try:
+        return files.is_dir(folder) and bool(find_epochs(folder, files))
+    except (NotFoundError, ParseError):  # gone meanwhile (work/ renamed to result/), or two files of one step
+        return False
+
+
+def job_review(job_dir: Path, result: Path | None) -> JobReview | None:
+    """The review files of the job whose folder is ``job_dir`` (``result``: its result folder when it
+    succeeded, else None), or None when it has none (yet).
+
+    Raises:
+        PathError: an epoch file there is a link leading out of the job's folder (never followed).
+    """
+    files = ConfinedFiles(job_dir, label=f"the folder of job {job_dir.name}")
+    places = [result] if result is not None else [job_dir / "work", job_dir / "checkpoint" / "review"]
+    for base in places:
+        sets = tuple(name for name, sub in JOB_SETS.items() if _has_epochs(base / sub, files))
+        if sets:
+            return JobReview(job_dir, base, sets, files)
+    return None
 
 
 # -- form (b): descriptors ------------------------------------------------------------------------

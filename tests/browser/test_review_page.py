@@ -103,3 +103,63 @@ def test_demo_example_shows_real_pictures(browser: Any, viewer_url: str) -> None
         assert width > 0
     finally:
         context.close()
+
+
+TINY_TRAIN = {"backbone": "tiny", "tiny_width": 4, "conv_blocks": 1, "block_channels": 8, "embedding_dim": 8,
+              "image_width": 32, "image_height": 32, "g_plus": 2, "g_minus": 1, "L": 4, "n_s": 2,
+              "test_fraction": 0.2, "val_fraction": 0.25, "eval_classes": 8, "eval_per_class": 2,
+              "device": "cpu", "threads": 1}
+
+
+def test_training_jobs_are_in_the_folder_list_and_open(browser: Any, tiles: Any, tmp_path: Any) -> None:
+    """A finished train_descriptor job is offered in the folder list (labelled by kind and state) and
+    opens with its epochs; a running one gains its new evaluations while the page is open."""
+    pytest.importorskip("torch")
+    import time
+
+    import httpx
+    from conftest import serve
+
+    from odoviz_server.training.synthetic import write_route
+
+    paths = write_route(tmp_path / "data")
+    with serve(tmp_path / "data", tmp_path / "state", tiles) as url:
+        base = url.removesuffix("/viewer/")
+        ids = [httpx.post(f"{base}/api/jobs", json={"kind": "train_descriptor", "inputs": paths,
+                                                    "params": {**TINY_TRAIN, "epochs": epochs}}).json()["id"]
+               for epochs in (2, 500)]
+        finished, running = ids
+        deadline = time.monotonic() + 300
+        while httpx.get(f"{base}/api/jobs/{finished}").json()["status"] in ("queued", "running"):
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        context = browser.new_context(viewport={"width": 1200, "height": 800})
+        try:
+            page = context.new_page()
+            page.set_default_timeout(30_000)
+            page.goto(f"{base}/plugins/retrieval_review/review.html")  # no data-root folder: the newest job
+            page.wait_for_function(f"[...document.querySelectorAll('#folders option')].some(o => o.value === "
+                                   f"'job:{finished}' && o.label.includes('train_descriptor'))")
+            option = page.locator(f"#folders option[value='job:{finished}/test']")
+            assert "succeeded" in (option.get_attribute("label") or "")
+            page.goto(f"{base}/plugins/retrieval_review/review.html?job={finished}")
+            page.locator("#anchors tbody tr").first.wait_for()
+            assert page.locator("#epoch-label").text_content() == "0"
+            assert "train_descriptor, succeeded" in (page.locator("#status").text_content() or "")
+            slide(page, "#epoch", 2)
+            page.wait_for_function("document.getElementById('epoch-label').textContent === '8'")
+            page.locator("#folder").fill(f"job:{finished}/test")
+            page.locator("#folder-form button").click()
+            page.wait_for_function("document.getElementById('status').textContent.includes('test: 1 epochs')")
+            # The running job: opened at its first evaluation, it follows the new ones.
+            while httpx.get(f"{base}/api/plugins/retrieval_review/folder", params={"job": running}).status_code != 200:
+                assert time.monotonic() < deadline
+                time.sleep(0.2)
+            page.goto(f"{base}/plugins/retrieval_review/review.html?job={running}")
+            page.locator("#anchors tbody tr").first.wait_for()
+            page.wait_for_function("Number(document.getElementById('epoch').max) >= 1", timeout=120_000)
+            page.wait_for_function("document.getElementById('epoch-label').textContent !== '0'")
+            assert "running" in (page.locator("#status").text_content() or "")
+        finally:
+            context.close()
+            httpx.post(f"{base}/api/jobs/{running}/cancel")

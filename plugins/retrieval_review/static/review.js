@@ -1,17 +1,29 @@
 // Top-k retrieval review page (docs/review.md). Form (a): a folder of distances_<epoch>.npz with
 // data.json, reviewed epoch by epoch; form (b): a top-k the server computed from descriptors.
-// URL: ?folder=<data-root folder>[&epoch=N] or ?review=<id>.
+// URL: ?folder=<data-root folder>[&epoch=N], ?job=<job id>[&set=val|test][&epoch=N] or ?review=<id>.
+// The folder box holds a data-root folder or "job:<id>" / "job:<id>/test" (a job's review set).
 
 import { drawMap, fmt, recallChart, trendChart } from "./review_charts.js";
 import { caption, isFailure, renderStrip, renderTable, showImage } from "./review_view.js";
 
 const API = "/api/plugins/retrieval_review";
 const TABLE_ROWS = 400;
+const JOB_POLL_MS = 5000;
+const JOB = /^job:([0-9a-f]{32})(?:\/(val|test))?$/;
 const $ = (id) => document.getElementById(id);
 const state = {
   mode: null, folder: null, epochs: [], epochIndex: 0, K: 25, k: 5, keepTwins: true, failures: false,
-  rows: [], anchor: 0, match: 0, metrics: [], review: null, tables: new Map(),
+  rows: [], anchor: 0, match: 0, metrics: [], review: null, tables: new Map(), query: "", poll: null,
 };
+
+/** The API query naming what the folder box holds: a data-root folder, or a job's review set. */
+function sourceQuery(text) {
+  const job = JOB.exec(text);
+  return job ? `job=${job[1]}&set=${job[2] || "val"}` : `folder=${encodeURIComponent(text)}`;
+}
+
+/** The folder box's text for a job's review set (what its entry in the folder list holds). */
+const jobText = (id, set) => `job:${id}${set && set !== "val" ? `/${set}` : ""}`;
 
 async function getJSON(url, options) {
   const response = await fetch(url, options);
@@ -34,30 +46,64 @@ function visibleRows() {
 // -- form (a) ------------------------------------------------------------------------------------
 async function openFolder(folder, epoch) {
   status(`Opening ${folder}…`);
-  const info = await getJSON(`${API}/folder?folder=${encodeURIComponent(folder)}`);
-  Object.assign(state, { mode: "a", folder, epochs: info.epochs, K: info.max_k, review: null, tables: new Map() });
+  clearTimeout(state.poll);
+  const query = sourceQuery(folder);
+  const info = await getJSON(`${API}/folder?${query}`);
+  Object.assign(state, { mode: "a", folder, query, epochs: info.epochs, K: info.max_k, review: null,
+    tables: new Map() });
   const wanted = info.epochs.findIndex((e) => e.epoch === epoch);
   state.epochIndex = wanted >= 0 ? wanted : 0;
   $("folder").value = folder;
   $("epoch").max = String(info.epochs.length - 1);
   $("epoch").value = String(state.epochIndex);
   $("epoch-box").hidden = $("twins-box").hidden = false;
-  history.replaceState(null, "", `?folder=${encodeURIComponent(folder)}`);
+  history.replaceState(null, "", `?${query}`);
   await loadMetrics();
   await showEpoch();
-  status(`${folder}: ${info.epochs.length} epochs, B = ${info.epochs[0].batch_size}` +
+  folderStatus(info);
+  if (info.job_record) followJob(folder, info);
+}
+
+function folderStatus(info) {
+  const job = info.job_record;
+  const what = job ? `job ${info.job.slice(0, 8)} (${job.kind}, ${job.status}${job.status === "running" ?
+    ` ${Math.round(100 * job.progress)} %: ${job.message}` : ""}), ${info.set}` : info.folder;
+  status(`${what}: ${info.epochs.length} epochs, B = ${info.epochs[0].batch_size}` +
     (info.has_data_json ? "" : " (no data.json: no images)"));
 }
 
+/** While a job runs, look for new evaluations every JOB_POLL_MS and add them to the slider. */
+function followJob(folder, info) {
+  if (!["queued", "running"].includes(info.job_record.status)) return;
+  state.poll = setTimeout(async () => {
+    if (state.mode !== "a" || state.folder !== folder) return;
+    try {
+      const now = await getJSON(`${API}/folder?${state.query}`);
+      if (state.folder !== folder) return;
+      if (now.epochs.length !== state.epochs.length) {
+        const atLast = state.epochIndex === state.epochs.length - 1;
+        state.epochs = now.epochs;
+        $("epoch").max = String(now.epochs.length - 1);
+        if (atLast) state.epochIndex = now.epochs.length - 1;  // follow the newest evaluation
+        $("epoch").value = String(state.epochIndex);
+        await loadMetrics();
+        await showEpoch();
+      }
+      folderStatus(now);
+      followJob(folder, now);
+    } catch (error) { fail(error); }
+  }, JOB_POLL_MS);
+}
+
 async function loadMetrics() {
-  const url = `${API}/metrics?folder=${encodeURIComponent(state.folder)}&k_max=${state.K}&keep_twins=${state.keepTwins}`;
+  const url = `${API}/metrics?${state.query}&k_max=${state.K}&keep_twins=${state.keepTwins}`;
   state.metrics = (await getJSON(url)).epochs;
 }
 
 async function epochTable(epoch) {
   const key = `${epoch}|${state.keepTwins}`;
   if (!state.tables.has(key)) {
-    const url = `${API}/table?folder=${encodeURIComponent(state.folder)}&epoch=${epoch}&k=${state.K}` +
+    const url = `${API}/table?${state.query}&epoch=${epoch}&k=${state.K}` +
       `&keep_twins=${state.keepTwins}`;
     state.tables.set(key, getJSON(url));
   }
@@ -82,6 +128,7 @@ async function openReview(id) {
     first = first ?? page;
     rows = rows.concat(page.rows);
   }
+  clearTimeout(state.poll);
   Object.assign(state, { mode: "b", review: first, rows, K: Math.min(first.k, 25), folder: null, epochs: [] });
   state.metrics = first.metrics ? [first.metrics] : [];
   $("epoch-box").hidden = $("twins-box").hidden = true;
@@ -235,16 +282,20 @@ $("reviews").addEventListener("change", () => { if ($("reviews").value) openRevi
 
 async function start() {
   const params = new URLSearchParams(location.search);
+  // Data-root folders first, then the jobs' review sets (newest first), labelled by kind and state.
   const found = getJSON(`${API}/discover`).then((d) => {
-    $("folders").replaceChildren(...d.folders.map((f) => new Option(`${f.epoch_files} epochs`, f.folder)));
-    $("folder").placeholder = d.folders.length ? d.folders[0].folder : "no distances_*.npz found; type a folder";
-    return d.folders;
+    const entries = [...d.folders.map((f) => ({ text: f.folder, label: `${f.epoch_files} epochs` })),
+      ...d.jobs.map((j) => ({ text: jobText(j.job, j.set), label: j.label }))];
+    $("folders").replaceChildren(...entries.map((e) => new Option(e.label, e.text)));
+    $("folder").placeholder = entries.length ? entries[0].text : "no distances_*.npz found; type a folder";
+    return entries;
   });
   refreshReviews().catch(fail);
   if (params.get("review")) return openReview(params.get("review"));
-  const folder = params.get("folder") || (await found)[0]?.folder;
+  const folder = params.get("folder") || (params.get("job") && jobText(params.get("job"), params.get("set"))) ||
+    (await found)[0]?.text;
   if (folder) return openFolder(folder, params.has("epoch") ? Number(params.get("epoch")) : undefined);
-  status("No review folder found under the data root; type one, or compute a top-k from descriptors.");
+  status("No review folder found under the data root or in the jobs; type one, or compute a top-k from descriptors.");
 }
 
 start().catch(fail);
