@@ -133,9 +133,9 @@ class ConvVAE(nn.Module):
 
 class Im2colConv(nn.Module):
     """A Conv2d computed as one matrix product over unfolded patches (im2col): the same numbers as
-    the convolution it is made from, faster on a CPU where the output map is tiny and the channels
-    many (the last encoder blocks: 2×2 and 1×1 outputs of 512 and 1024 channels), since direct
-    convolution kernels are tuned for large maps."""
+    the convolution it is made from. Used for the last encoder blocks (2×2 and 1×1 outputs of 512
+    and 1024 channels), where direct convolution kernels, tuned for large maps, gain nothing: in A/B
+    runs on a shared 2-core CPU it was on par with them or up to a third faster."""
 
     def __init__(self, conv: nn.Conv2d) -> None:
         super().__init__()
@@ -187,8 +187,8 @@ class VAEEncoder(nn.Module):
             else:
                 fused.append(layer)
         vae.train(was_training)
-        # channels-last (NHWC) convolutions: oneDNN and cuDNN run them faster, the 3-channel first
-        # layer by several times on a CPU.
+        # channels-last (NHWC): the layout the job's images arrive in (to_input's permuted view),
+        # and the one oneDNN and cuDNN convolve the 3-channel first layer fastest in.
         self.encoder = nn.Sequential(*fused).to(memory_format=torch.channels_last)
         self.fc_mu = vae.fc_mu
         self.config = vae.config

@@ -141,13 +141,14 @@ def test_training_jobs_are_in_the_folder_list_and_open(browser: Any, tiles: Any,
             page.wait_for_function(f"[...document.querySelectorAll('#folders option')].some(o => o.value === "
                                    f"'job:{finished}' && o.label.includes('train_descriptor'))")
             option = page.locator(f"#folders option[value='job:{finished}/test']")
-            assert "succeeded" in (option.get_attribute("label") or "")
+            assert "succeeded" in (option.text_content() or "")
             page.goto(f"{base}/plugins/retrieval_review/review.html?job={finished}")
             page.locator("#anchors tbody tr").first.wait_for()
-            assert page.locator("#epoch-label").text_content() == "0"
-            assert "train_descriptor, succeeded" in (page.locator("#status").text_content() or "")
-            slide(page, "#epoch", 2)
-            page.wait_for_function("document.getElementById('epoch-label').textContent === '8'")
+            page.wait_for_function("document.getElementById('status').textContent.includes('train_descriptor, "
+                                   "succeeded')")
+            assert page.locator("#epoch-label").text_content() == "8"  # a job opens at its newest evaluation
+            slide(page, "#epoch", 0)
+            page.wait_for_function("document.getElementById('epoch-label').textContent === '0'")
             page.locator("#folder").fill(f"job:{finished}/test")
             page.locator("#folder-form button").click()
             page.wait_for_function("document.getElementById('status').textContent.includes('test: 1 epochs')")
@@ -157,9 +158,11 @@ def test_training_jobs_are_in_the_folder_list_and_open(browser: Any, tiles: Any,
                 time.sleep(0.2)
             page.goto(f"{base}/plugins/retrieval_review/review.html?job={running}")
             page.locator("#anchors tbody tr").first.wait_for()
-            page.wait_for_function("Number(document.getElementById('epoch').max) >= 1", timeout=120_000)
-            page.wait_for_function("document.getElementById('epoch-label').textContent !== '0'")
-            assert "running" in (page.locator("#status").text_content() or "")
+            page.wait_for_function("document.getElementById('status').textContent.includes('running')")
+            shown = page.locator("#epoch-label").text_content()
+            page.wait_for_function(f"document.getElementById('epoch-label').textContent !== {shown!r}",
+                                   timeout=120_000)  # the poll found a newer evaluation and moved to it
+            assert int(page.locator("#epoch").get_attribute("max") or 0) >= 1
         finally:
             context.close()
             httpx.post(f"{base}/api/jobs/{running}/cancel")

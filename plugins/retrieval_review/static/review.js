@@ -52,7 +52,8 @@ async function openFolder(folder, epoch) {
   Object.assign(state, { mode: "a", folder, query, epochs: info.epochs, K: info.max_k, review: null,
     tables: new Map() });
   const wanted = info.epochs.findIndex((e) => e.epoch === epoch);
-  state.epochIndex = wanted >= 0 ? wanted : 0;
+  // A folder opens at its first epoch; a job at its newest evaluation (what a user watching it wants).
+  state.epochIndex = wanted >= 0 ? wanted : info.job_record ? info.epochs.length - 1 : 0;
   $("folder").value = folder;
   $("epoch").max = String(info.epochs.length - 1);
   $("epoch").value = String(state.epochIndex);
