@@ -333,7 +333,8 @@ def test_a_finished_job_opens_in_the_review(training: tuple[TestClient, Path, di
     assert job[:8] in entries[0]["label"] and "succeeded" in entries[0]["label"]
     info = client.get(f"{API}/folder", params={"job": job}).json()
     assert [e["epoch"] for e in info["epochs"]] == [0, 4, 8] and info["has_data_json"]  # steps of each evaluation
-    assert info["job"] == job and info["set"] == "val" and info["job_record"]["status"] == "succeeded"
+    assert info["job"] == job and info["set"] == "val" and info["folder"] is None
+    assert info["job_record"]["status"] == "succeeded"
     assert state.as_posix() not in str(info)  # answers never name where the server keeps its state
     result = state / record["result_path"]
     metrics = client.get(f"{API}/metrics", params={"job": job, "k_max": 5}).json()["epochs"]

@@ -146,5 +146,7 @@ def test_curate_train_review_embed_map(app: tuple[TestClient, Path]) -> None:
     assert evaluation["ground_truth"] == "e2e/loops_e2e.csv"
     assert evaluation["tp"] + evaluation["fn"] > 0  # the revisit's loops are in the ground truth
     assert evaluation["recall"] is None or 0 <= evaluation["recall"] <= 1
-    # The job evaluated the same run against the same ground truth when it mapped.
-    print({k: evaluation[k] for k in ("tp", "fp", "fn", "precision", "recall")}, mapped["summary"].get("evaluation"))
+    # The job evaluated the same run against the same ground truth when it mapped: the same counts.
+    (run,) = mapped["summary"]["runs"]
+    assert {k: evaluation[k] for k in ("tp", "fp", "tn", "fn", "precision", "recall")} == \
+        {k: run["evaluation"][k] for k in ("tp", "fp", "tn", "fn", "precision", "recall")}

@@ -2,7 +2,8 @@
 
 Thin edges over ``odoviz_server.review.review_service``: form (a) reads a folder of ``distances_*.npz``
 epochs (a data-root ``folder``, or a job's review set by ``job`` id and ``set``, read through an
-opener confined to that job's folder ``state_dir/jobs/<id>/``), form (b) computes the exact top-k of two descriptor files and keeps it in this app's
+opener confined to that job's folder ``state_dir/jobs/<id>/``), form (b) computes the exact top-k of
+two descriptor files and keeps it in this app's
 :class:`~odoviz_server.review.review_service.ReviewStore` (shared with the viewer panel).
 """
 
@@ -69,7 +70,7 @@ class Source:
     """A review folder as a request names it: a data-root ``folder`` or a job's review set.
 
     ``path`` is read through ``files`` (the data root's opener, or one confined to the job's folder);
-    ``names`` is what the answers repeat (``{"folder"}`` or ``{"job", "set"}``).
+    ``names`` is what the answers repeat (``{"folder"}``, or ``{"folder": None, "job", "set"}``).
     """
 
     path: Path
@@ -101,7 +102,7 @@ def source(settings: Settings, jobs: Any, folder: str | None, job: str | None, s
     if review is None:
         raise NotFoundError(f"job {job} ({record.kind}, {record.status}) has no review files "
                             "(distances_*.npz) yet")
-    return Source(review.folder(set_name), review.files, False, {"job": job, "set": set_name})
+    return Source(review.folder(set_name), review.files, False, {"folder": None, "job": job, "set": set_name})
 
 
 def job_entries(jobs: Any, limit: int = JOB_LIMIT) -> list[dict[str, Any]]:
