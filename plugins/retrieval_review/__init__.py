@@ -1,7 +1,8 @@
 """Top-k retrieval review (docs/review.md): one built-in plugin, registered as any lab's plugin is.
 
-* ``routes.py``: the API under ``/api/plugins/retrieval_review/``;
-* ``panel.py``: the **Retrieval** folder in every 3D-viewer tab;
+* ``review_routes.py``: the API under ``/api/plugins/retrieval_review/`` (data-root folders, and the
+  review files of the server's jobs addressed by job id);
+* ``review_panel.py``: the **Retrieval** folder in every 3D-viewer tab;
 * ``static/``: the review page, served at ``/plugins/retrieval_review/review.html`` (``add_static``).
 
 The maths are the cores in ``odoviz_server.review`` (readers, top-k, metrics, descriptors, service).
