@@ -34,3 +34,18 @@ def demo_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from odoviz_server.demo import generate
 
     return generate(tmp_path_factory.mktemp("demo") / "demo", images=True)
+
+
+@pytest.fixture()
+def image_root(tmp_path: Path) -> Path:
+    """A data root with a JPEG (pics/blocks.jpg) and a raw RobotCar Bayer PNG (stereo/centre/1.png)."""
+    import cv2
+    from test_images import blocks_rgb, mosaic
+
+    root = tmp_path / "data"
+    (root / "pics").mkdir(parents=True)
+    cv2.imwrite(str(root / "pics" / "blocks.jpg"), cv2.cvtColor(blocks_rgb(64, 64), cv2.COLOR_RGB2BGR))
+    raw = root / "oxford_robotcar" / "run" / "stereo" / "centre"
+    raw.mkdir(parents=True)
+    cv2.imwrite(str(raw / "1.png"), mosaic(blocks_rgb(64, 64), "GBRG"))
+    return root

@@ -136,18 +136,8 @@ def data_client(root: Path, state: Path, registry: Registry | None = None) -> Te
     return TestClient(create_app(Settings(data_root=root, state_dir=state, tile_url=None), registry))
 
 
-@pytest.fixture()
-def root(tmp_path: Path) -> Path:
-    root = tmp_path / "data"
-    (root / "pics").mkdir(parents=True)
-    cv2.imwrite(str(root / "pics" / "blocks.jpg"), cv2.cvtColor(blocks_rgb(64, 64), cv2.COLOR_RGB2BGR))
-    raw = root / "oxford_robotcar" / "run" / "stereo" / "centre"
-    raw.mkdir(parents=True)
-    cv2.imwrite(str(raw / "1.png"), mosaic(blocks_rgb(64, 64), "GBRG"))
-    return root
-
-
-def test_real_jpeg_thumbnail_cached_with_etag(root: Path, tmp_path: Path) -> None:
+def test_real_jpeg_thumbnail_cached_with_etag(image_root: Path, tmp_path: Path) -> None:
+    root = image_root
     client = data_client(root, tmp_path / "state")
     r = client.get("/api/images/pics/blocks.jpg", params={"max_size": 32})
     assert r.status_code == 200 and "x-odoviz-placeholder" not in r.headers
@@ -160,7 +150,8 @@ def test_real_jpeg_thumbnail_cached_with_etag(root: Path, tmp_path: Path) -> Non
     assert len(client.app.state.image_cache) == 1  # type: ignore[attr-defined]
 
 
-def test_raw_robotcar_png_is_demosaiced(root: Path, tmp_path: Path) -> None:
+def test_raw_robotcar_png_is_demosaiced(image_root: Path, tmp_path: Path) -> None:
+    root = image_root
     client = data_client(root, tmp_path / "state")
     r = client.get("/api/images/oxford_robotcar/run/stereo/centre/1.png")
     assert r.status_code == 200

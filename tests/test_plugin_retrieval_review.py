@@ -18,7 +18,7 @@ import pytest
 import test_viewer_offsets_panel as stand_in
 from fastapi.testclient import TestClient
 from test_api_images import decode
-from test_images import blocks_rgb, mosaic
+from test_images import blocks_rgb
 
 from odoviz_server.app import create_app
 from odoviz_server.model.memo import Memo
@@ -102,18 +102,8 @@ def test_unknown_epoch_and_bad_folders(real: TestClient) -> None:
 
 
 # -- images of the data root ---------------------------------------------------------------------
-@pytest.fixture()
-def root(tmp_path: Path) -> Path:
-    root = tmp_path / "data"
-    (root / "pics").mkdir(parents=True)
-    cv2.imwrite(str(root / "pics" / "blocks.jpg"), cv2.cvtColor(blocks_rgb(64, 64), cv2.COLOR_RGB2BGR))
-    raw = root / "oxford_robotcar" / "run" / "stereo" / "centre"
-    raw.mkdir(parents=True)
-    cv2.imwrite(str(raw / "1.png"), mosaic(blocks_rgb(64, 64), "GBRG"))
-    return root
-
-
-def test_image_paths_resolve_next_to_the_file_first(root: Path) -> None:
+def test_image_paths_resolve_next_to_the_file_first(image_root: Path) -> None:
+    root = image_root
     (root / "set" / "pics").mkdir(parents=True)
     shutil.copy(root / "pics" / "blocks.jpg", root / "set" / "pics" / "blocks.jpg")
     assert svc.resolve_image(root, root / "set", "pics/blocks.jpg") == "set/pics/blocks.jpg"
