@@ -21,11 +21,12 @@ from odoviz_server.curation import pipelines as curation
 from odoviz_server.curation.exports import Traversal
 from odoviz_server.curation.locations import BatchSampler, LocationClasses
 from odoviz_server.curation.matching import MatchParams
-from odoviz_server.errors import ConfError, OdovizError
+from odoviz_server.errors import ConfError
 from odoviz_server.io.atomic import write_atomic
 from odoviz_server.paths import relative_to_root
 from odoviz_server.training import checkpoints as ck
 from odoviz_server.training.augment import Augment, augment
+from odoviz_server.training.cancelled import TrainingCancelled
 from odoviz_server.training.data import (
     EvalSet,
     ImageLoader,
@@ -51,10 +52,6 @@ CURVE = "curve.json"
 MODEL = "model.pt"
 #: Share of the progress bar for loading and curating; training has the rest.
 PREPARING = 0.05
-
-
-class TrainingCancelled(OdovizError):
-    """The user cancelled the job (the last epoch's checkpoint stays, to resume from)."""
 
 
 @dataclass

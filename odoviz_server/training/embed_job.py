@@ -68,7 +68,7 @@ def run_embed(params: EmbedParams, trajectory: Path, model: Path | None, workdir
     """
     torch = require_torch("job kind 'embed'")
     from odoviz_server.model.trajectory_store import TrajectoryStore
-    from odoviz_server.training.descriptor_job import TrainingCancelled
+    from odoviz_server.training.cancelled import TrainingCancelled
     from odoviz_server.training.model import load_model
 
     device = pick_device(params.device)

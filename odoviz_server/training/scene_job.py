@@ -14,9 +14,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from odoviz_server.errors import ConfError, OdovizError
+from odoviz_server.errors import ConfError
 from odoviz_server.io.atomic import write_atomic
 from odoviz_server.paths import relative_to_root
+from odoviz_server.training.cancelled import TrainingCancelled
 from odoviz_server.training.scene_params import TrainSceneClassifierParams, TrainVAEParams
 
 Progress = Callable[[float, str], None]
@@ -25,10 +26,6 @@ LOADING, DECODING = 0.02, 0.10
 IMAGES_FILE = "images.csv"
 CLASSIFIER_FILE = "classifier.json"
 PREDICTIONS_FILE = "predictions.csv"
-
-
-class SceneJobCancelled(OdovizError):
-    """The user cancelled a scene-descriptor job (the plugin turns it into JobCancelled)."""
 
 
 def run_train_vae(params: TrainVAEParams, trajectories: Sequence[Path], workdir: Path, data_root: Path,
@@ -40,7 +37,7 @@ def run_train_vae(params: TrainVAEParams, trajectories: Sequence[Path], workdir:
         The job summary (docs/scene_descriptors.md, "train_vae").
     Raises:
         MissingExtraError (no torch), ConfError (bad device, resume mismatch, no images),
-        NotFoundError (resume_from without a checkpoint), SceneJobCancelled, TrainingDiverged.
+        NotFoundError (resume_from without a checkpoint), TrainingCancelled, TrainingDiverged.
     """
     from odoviz_server.training.torch_support import require_torch
 
@@ -76,7 +73,6 @@ def _train_vae(params: TrainVAEParams, trajectories: Sequence[Path], workdir: Pa
         BEST_FILE,
         TrainConfig,
         TrainHooks,
-        TrainingCancelled,
         train_vae,
     )
 
@@ -96,12 +92,9 @@ def _train_vae(params: TrainVAEParams, trajectories: Sequence[Path], workdir: Pa
     hooks = TrainHooks(progress=lambda f, m: progress(DECODING + (1 - DECODING) * f, m), log=log, cancelled=cancelled)
     log(f"training a {params.variant} VAE ({params.image_size}x{params.image_size}, latent {params.latent_dim}) on "
         f"{len(split[0])} images, validating on {len(split[1])}, on {describe_device(device)['device']}")
-    try:
-        result = train_vae(images, split, model, loss, config, device=device, workdir=workdir,
-                           checkpoint=checkpoints.job_checkpoint_path(workdir), hooks=hooks, resume=resume,
-                           resume_best=best, image_info={"traversals": sources, "image_size": params.image_size})
-    except TrainingCancelled as e:
-        raise SceneJobCancelled(e.message) from None
+    result = train_vae(images, split, model, loss, config, device=device, workdir=workdir,
+                       checkpoint=checkpoints.job_checkpoint_path(workdir), hooks=hooks, resume=resume,
+                       resume_best=best, image_info={"traversals": sources, "image_size": params.image_size})
     progress(1.0, "done")
     return {**result, "device": describe_device(device), "variant": params.variant, "lambda_od": params.lambda_od,
             "lambda_d": params.effective_lambda_d(), "beta": params.beta, "image_size": params.image_size,
@@ -147,7 +140,7 @@ def _decode(paths: Sequence[Path], size: int, bayers: Sequence[str | None] | Non
         return load_images(paths, size, bayers, workers=workers, cancelled=cancelled,
                            progress=lambda f, m: progress(LOADING + (DECODING - LOADING) * f, m))
     except InterruptedError as e:
-        raise SceneJobCancelled(str(e)) from None
+        raise TrainingCancelled(str(e)) from None
 
 
 def _write_image_list(path: Path, paths: Sequence[Path], split: tuple[Any, Any], data_root: Path) -> None:
@@ -170,7 +163,7 @@ def run_train_scene_classifier(params: TrainSceneClassifierParams, labels_csv: P
         The job summary (docs/scene_descriptors.md, "train_scene_classifier").
     Raises:
         MissingExtraError, ConfError (neither or both VAE sources), NotFoundError, ParseError (labels),
-        SceneJobCancelled.
+        TrainingCancelled.
     """
     from odoviz_server.training.torch_support import require_torch
 
@@ -205,7 +198,7 @@ def _train_classifier(params: TrainSceneClassifierParams, labels_csv: Path, weig
     try:
         head = sc.train_linear_head(features, labelled.labels, len(labelled.classes), split, head_config, cancelled)
     except InterruptedError as e:
-        raise SceneJobCancelled(str(e)) from None
+        raise TrainingCancelled(str(e)) from None
     train = sc.evaluate_head(head, features, labelled.labels, split[0], labelled.classes)
     validation = sc.evaluate_head(head, features, labelled.labels, split[1], labelled.classes)
     vae_ref = {"job": params.vae_job} if params.vae_job else {"file": relative_to_root(data_root, source)}

@@ -26,6 +26,7 @@ import torch
 
 from odoviz_server.errors import ConfError, OdovizError
 from odoviz_server.io.atomic import write_atomic
+from odoviz_server.training.cancelled import TrainingCancelled
 from odoviz_server.training.checkpoints import Checkpoint, resume_into, save_checkpoint
 from odoviz_server.training.dip import LossConfig, vae_loss
 from odoviz_server.training.torch_support import seed_everything
@@ -35,10 +36,6 @@ BEST_FILE = "best.pt"
 WEIGHTS_FILE = "vae.pt"
 CURVE_FILE = "curve.json"
 TERMS = ("loss", "reconstruction", "kl", "dip")
-
-
-class TrainingCancelled(OdovizError):
-    """The user cancelled the training; the checkpoint of the last finished epoch stays."""
 
 
 class TrainingDiverged(OdovizError):

@@ -36,7 +36,8 @@ class TrainDescriptorKind(JobKind):
 
     def run(self, params: TrainDescriptorParams, inputs: dict[str, Path], workdir: Path,
             reporter: Reporter) -> dict[str, Any]:
-        from odoviz_server.training.descriptor_job import TrainingCancelled, run_training
+        from odoviz_server.training.cancelled import TrainingCancelled
+        from odoviz_server.training.descriptor_job import run_training
 
         others = [inputs[s.name] for s in self.inputs if s.name.startswith("other") and s.name in inputs]
         try:
@@ -63,7 +64,7 @@ class EmbedKind(JobKind):
 
     def run(self, params: EmbedParams, inputs: dict[str, Path], workdir: Path,
             reporter: Reporter) -> dict[str, Any]:
-        from odoviz_server.training.descriptor_job import TrainingCancelled
+        from odoviz_server.training.cancelled import TrainingCancelled
         from odoviz_server.training.embed_job import run_embed
 
         try:

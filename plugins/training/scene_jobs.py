@@ -33,14 +33,15 @@ class TrainVAEKind(JobKind):
 
     def run(self, params: TrainVAEParams, inputs: dict[str, Path], workdir: Path,
             reporter: Reporter) -> dict[str, Any]:
-        from odoviz_server.training.scene_job import SceneJobCancelled, run_train_vae
+        from odoviz_server.training.cancelled import TrainingCancelled
+        from odoviz_server.training.scene_job import run_train_vae
 
         trajectories = [inputs[s.name] for s in self.inputs if s.name in inputs]
         env = reporter.env
         try:
             return run_train_vae(params, trajectories, workdir, env.data_root, env.state_dir, env.registry(),
                                  progress=reporter.progress, log=reporter.log, cancelled=reporter.cancelled)
-        except SceneJobCancelled as e:
+        except TrainingCancelled as e:
             raise JobCancelled(e.message) from None
 
 
@@ -60,14 +61,15 @@ class TrainSceneClassifierKind(JobKind):
 
     def run(self, params: TrainSceneClassifierParams, inputs: dict[str, Path], workdir: Path,
             reporter: Reporter) -> dict[str, Any]:
-        from odoviz_server.training.scene_job import SceneJobCancelled, run_train_scene_classifier
+        from odoviz_server.training.cancelled import TrainingCancelled
+        from odoviz_server.training.scene_job import run_train_scene_classifier
 
         env = reporter.env
         try:
             return run_train_scene_classifier(params, inputs["labels"], inputs.get("vae_weights"), workdir,
                                               env.data_root, env.state_dir, progress=reporter.progress,
                                               log=reporter.log, cancelled=reporter.cancelled)
-        except SceneJobCancelled as e:
+        except TrainingCancelled as e:
             raise JobCancelled(e.message) from None
 
 
