@@ -10,6 +10,7 @@ from pathlib import Path
 from fastapi import FastAPI
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 
 from odoviz_server import __version__
 from odoviz_server.api import (
@@ -21,9 +22,13 @@ from odoviz_server.api import (
     plugin_routes,
     trajectory_routes,
 )
+from odoviz_server.api.auth_routes import install_auth
 from odoviz_server.api.error_responses import install_error_handlers
+from odoviz_server.api.limits import install_limits
+from odoviz_server.api.security import install_host_origin_checks, install_rate_limits
 from odoviz_server.errors import NotFoundError
 from odoviz_server.jobs import JobRunner
+from odoviz_server.model.limits import InputLimits
 from odoviz_server.model.memo import Memo
 from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.registry import Registry, build_registry
@@ -45,18 +50,27 @@ def create_app(settings: Settings, registry: Registry | None = None) -> FastAPI:
     if not settings.data_root.is_dir():
         raise NotFoundError(f"data root {settings.data_root} is not a directory")
     registry = build_registry(settings.plugin_dirs) if registry is None else registry
-    app = FastAPI(title="odoviz-server", version=__version__,
+    # FastAPIOffline: /docs and /redoc load Swagger UI / ReDoc from the package, not a CDN (offline labs).
+    app = FastAPIOffline(title="odoviz-server", version=__version__,
                   description="Browse, inspect and curate trajectories of driving datasets.", lifespan=_lifespan)
     app.state.settings = settings
     app.state.registry = registry
     app.state.store = TrajectoryStore(registry, settings.cache_dir, data_root=settings.data_root,
-                                      memory_items=settings.memory_trajectories)
+                                      memory_items=settings.memory_trajectories,
+                                      memory_bytes=settings.memory_trajectory_bytes,
+                                      input_limits=InputLimits.from_settings(settings))
     app.state.memo = Memo()
     #: Called at shutdown, last added first (with a lifespan, Starlette runs no "shutdown" handlers).
     app.state.on_shutdown = []
     # Started on startup (or lazily on first use), stopped on shutdown: see _lifespan.
     app.state.jobs = JobRunner(settings, registry.job_kinds.values(), registry_factory=build_registry)
     install_error_handlers(app)
+    install_limits(app, settings.max_body_bytes)  # outermost: body size, and no exception reaches the server
+    # Middleware added last runs first: rate limits inside the accounts layer (they read
+    # request.state.user), Host/Origin outermost (docs/deploy.md). Add others between the two.
+    install_rate_limits(app, settings)
+    install_auth(app, settings)  # request.state.user; refuses anonymous requests in password mode (docs/auth.md)
+    install_host_origin_checks(app, settings)
     for module in (file_routes, parser_routes, plugin_routes, trajectory_routes, curation_routes, image_routes,
                    job_routes):
         app.include_router(module.router)

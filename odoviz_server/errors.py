@@ -95,3 +95,32 @@ class MissingExtraError(OdovizError):
 
     def to_dict(self) -> dict[str, object]:
         return {**super().to_dict(), "extra": self.extra, "missing": self.missing}
+
+
+class LimitError(OdovizError):
+    """An input over one of the server's resource limits (docs/limits.md): a request body, an image's
+    pixels, a parser's input file, a job's parameters.
+
+    Args:
+        what: what was too large, e.g. ``"image 'a.png' (20000x20000 = 400000000 pixels)"``.
+        limit: the limit's value, in ``unit``.
+        setting: the Settings field that sets it, e.g. ``"max_image_pixels"``.
+        variable: its environment variable, e.g. ``"ODOVIZ_MAX_IMAGE_PIXELS"``.
+        unit: ``"bytes"``, ``"pixels"``, ``"jobs"``.
+    """
+
+    http_status = 413
+
+    def __init__(self, what: str, limit: int, setting: str, variable: str, unit: str = "bytes") -> None:
+        self.limit, self.setting, self.variable, self.unit = limit, setting, variable, unit
+        super().__init__(f"{what} is over the limit of {limit} {unit} (setting {setting}, {variable})")
+
+    def to_dict(self) -> dict[str, object]:
+        return {**super().to_dict(), "limit": self.limit, "unit": self.unit, "setting": self.setting,
+                "variable": self.variable}
+
+
+class QueueFullError(LimitError):
+    """A user has as many queued jobs as ``Settings.max_queued_jobs`` allows: wait for some to start."""
+
+    http_status = 429

@@ -1,5 +1,11 @@
 """Oxford RobotCar INS (``<run>/gps/ins.csv``, 50 Hz fused GPS+INS): poses at the stereo (or mono)
-image timestamps, interpolated from the INS records, or the records themselves (docs/methods.md §1)."""
+image timestamps, interpolated from the INS records, or the records themselves (docs/methods.md §1).
+
+Positions come from the file's northing/easting/down columns (UTM metres printed to the µm), as the
+RobotCar SDK takes them, not from latitude/longitude, which the file prints with 6 decimals (a grid
+of 0.11 m × 0.07 m at Oxford): :func:`utm_positions`. Latitude/longitude stay as ``gps_lla`` for the
+map and for GPS-based matching.
+"""
 
 from __future__ import annotations
 
@@ -7,8 +13,15 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+import dataclasses
+import math
+from functools import lru_cache
 
+import numpy as np
+import pyproj
+
+from odoviz_server.model.geo import lla_to_utm, utm_epsg
+from odoviz_server.model.interpolate import bracket, lerp
 from odoviz_server.model.parser_base import Progress, no_progress
 from odoviz_server.model.trajectory import Trajectory
 from odoviz_server.parsers._robotcar import (
@@ -23,13 +36,17 @@ from odoviz_server.registry import Registry
 
 COLUMNS = ("timestamp", "ins_status", "latitude", "longitude", "altitude", "northing", "easting", "down",
            "utm_zone", "velocity_north", "velocity_east", "velocity_down", "roll", "pitch", "yaw")
-#: latitude, longitude, altitude, roll, pitch, yaw: the only columns read as numbers.
-USED = (2, 3, 4, 12, 13, 14)
+#: latitude, longitude, altitude, northing, easting, down, roll, pitch, yaw: the columns read as numbers.
+USED = (2, 3, 4, 5, 6, 7, 12, 13, 14)
+#: Largest distance (m) between the first record's northing/easting and its latitude/longitude
+#: projected to UTM for the UTM columns to be used: latitude/longitude carry 0.11 m of rounding;
+#: a file whose UTM columns are zero or of another zone falls back to latitude/longitude.
+UTM_AGREEMENT_M = 2.0
 
 
 class RobotCarInsParser(RobotCarParser):
     name = "robotcar_ins"
-    version = "1"
+    version = "2"
     description = ("Oxford RobotCar INS (gps/ins.csv): poses interpolated at the image timestamps "
                    "(stereo.timestamps or the image folder), else the 50 Hz INS records")
     file_patterns = ("ins.csv",)
@@ -44,7 +61,72 @@ class RobotCarInsParser(RobotCarParser):
         # yaw is the heading in radians, 0 = north, clockwise seen from above (NED).
         rec = Records(timestamps_us=c[0], lla=(c[2], c[3], c[4]), headings_deg=np.mod(np.degrees(c[14]), 360.0),
                       rpy_rad=(c[12], c[13], c[14]))
-        return build_trajectory(self, path, conf, rec, "INS", NED_BODY, progress)
+        trajectory = build_trajectory(self, path, conf, rec, "INS", NED_BODY, progress)
+        return utm_positions(trajectory, c[0], (c[2][0], c[3][0]), (c[5], c[6], c[7]), conf["origin_lla"])
+
+
+def utm_positions(t: Trajectory, record_us: np.ndarray, first_lat_lon: tuple[float, float],
+                  ned: tuple[np.ndarray, np.ndarray, np.ndarray], origin_lla: list[float] | None) -> Trajectory:
+    """``t`` (as :func:`build_trajectory` made it from latitude/longitude) with positions from the
+    records' UTM columns. Shared by the INS and GPS parsers.
+
+    Args:
+        t: poses at the records (``t.indices`` are record rows) or at image times (``t.timestamps_us``),
+            where the UTM columns are interpolated linearly as latitude/longitude were.
+        record_us: (R,) int64 record timestamps.
+        first_lat_lon: latitude, longitude (degrees) of the first record: its UTM zone is used.
+        ned: (R,) northing, easting and down columns, metres.
+        origin_lla: conf ``origin_lla``, or None for the first record.
+    Returns:
+        ``t`` with ``positions_xyz_m`` = (easting − E0, northing − N0, −down − up0): x grid east,
+        y grid north, z up. The origin (E0, N0, up0) is conf ``origin_lla`` projected to the zone,
+        else the first record's own UTM values; ``meta.origin_lla`` is then that point converted
+        back to latitude/longitude (more digits than the file prints), so that passing it to another
+        run's conf puts both runs in one frame to the millimetre. ``t`` is returned with only a note
+        added when the first record's UTM columns lie over :data:`UTM_AGREEMENT_M` from its
+        latitude/longitude (zeros, another zone).
+    """
+    northing, easting, down = ned
+    epsg = utm_epsg(*first_lat_lon)
+    e_check, n_check, _ = lla_to_utm(np.array([first_lat_lon[0]]), np.array([first_lat_lon[1]]), epsg)
+    miss = math.hypot(float(e_check[0]) - float(easting[0]), float(n_check[0]) - float(northing[0]))
+    if not miss <= UTM_AGREEMENT_M:
+        note = (f"positions from latitude/longitude: the first record's northing/easting lie {miss:.3g} m "
+                f"from its latitude/longitude in UTM (EPSG:{epsg})")
+        return t.replace(meta=dataclasses.replace(t.meta, notes=(*t.meta.notes, note)))
+    if origin_lla is None:
+        e0, n0, up0 = float(easting[0]), float(northing[0]), -float(down[0])
+        lon0, lat0 = _utm_to_lonlat(epsg).transform(e0, n0)
+        origin = (float(lat0), float(lon0), up0)
+    else:
+        lat, lon, up0 = (float(v) for v in origin_lla)
+        e, n, _ = lla_to_utm(np.array([lat]), np.array([lon]), epsg)
+        e0, n0, origin = float(e[0]), float(n[0]), (lat, lon, up0)
+    if t.meta.pose_source.endswith("records"):
+        rows = t.indices
+        east, north, up = easting[rows], northing[rows], -down[rows]
+    else:
+        b = bracket(record_us, t.timestamps_us)
+        east, north, up = lerp(easting, b), lerp(northing, b), -lerp(down, b)
+    positions = np.column_stack([east - e0, north - n0, up - up0])
+    frame = t.meta.frame.replace(
+        "positions: ENU metres (x east, y north, z up) about origin_lla",
+        f"positions: UTM metres (EPSG:{epsg}: x grid east, y grid north, z up) about origin_lla, from the "
+        f"file's northing/easting/down; grid north is {_convergence_deg(origin[0], origin[1], epsg):.2f}° "
+        "east of true north here")
+    return t.replace(positions_xyz_m=positions, meta=dataclasses.replace(t.meta, origin_lla=origin, frame=frame))
+
+
+@lru_cache(maxsize=8)
+def _utm_to_lonlat(epsg: int) -> pyproj.Transformer:
+    return pyproj.Transformer.from_crs(epsg, 4326, always_xy=True)
+
+
+def _convergence_deg(lat: float, lon: float, epsg: int) -> float:
+    """Meridian convergence (degrees): the angle from true north to grid north at (lat, lon), positive
+    where grid north lies east of true north (east of the zone's central meridian in the north)."""
+    central = (epsg % 100) * 6.0 - 183.0
+    return math.degrees(math.atan(math.tan(math.radians(lon - central)) * math.sin(math.radians(lat))))
 
 
 def register(registry: Registry) -> None:

@@ -61,7 +61,13 @@ def test_real_gps_files_parse(gps, shared_data: Path, run: str) -> None:
     assert t.timestamps_us.dtype == np.int64
     assert t.timestamps_us[0] == int(lines[0].split(",")[0]) and t.timestamps_us[-1] == int(lines[-1].split(",")[0])
     np.testing.assert_allclose(t.gps_lla[-1], [float(v) for v in lines[-1].split(",")[2:5]])
-    np.testing.assert_allclose(t.positions_xyz_m, lla_to_enu(t.gps_lla, t.meta.origin_lla))
+    # Positions from the UTM columns (µm) about the first fix, not from the 6-decimal latitude/longitude.
+    rows = np.array([[float(v) for v in line.split(",")[8:11]] for line in lines])
+    utm = np.column_stack([rows[:, 1] - rows[0, 1], rows[:, 0] - rows[0, 0], rows[0, 2] - rows[:, 2]])
+    np.testing.assert_allclose(t.positions_xyz_m, utm, rtol=0, atol=1e-6)
+    assert "UTM" in t.meta.frame and not t.meta.notes[1:]
+    # Within the rounding of latitude/longitude (and the 1.4° grid convergence over a few km) of ENU.
+    assert np.abs(t.positions_xyz_m - lla_to_enu(t.gps_lla, t.meta.origin_lla)).max() < 200
     assert np.all((t.headings_deg >= 0) & (t.headings_deg < 360))
 
 

@@ -11,7 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from odoviz_server.errors import ConfError, NotFoundError, ParseError
-from odoviz_server.model.geo import haversine_m, lla_to_enu
+from odoviz_server.model.geo import haversine_m, lla_to_enu, lla_to_utm
+from odoviz_server.model.summary import summarize
 from odoviz_server.model.parser_base import Offsets
 from odoviz_server.model.rotations import euler_zyx_to_wxyz
 from odoviz_server.parsers import _robotcar
@@ -96,12 +97,17 @@ def test_real_1210_ins_has_19144_records(ins, shared_data: Path) -> None:
     assert t.timestamps_us.dtype == np.int64 and np.array_equal(t.timestamps_us, times)
     assert t.timestamps_us[0] == 1418235094380671
     assert np.array_equal(t.timestamps_s, times / 1e6)
-    assert t.meta.origin_lla == (51.760643, -1.26125, 116.870901)
+    # The origin is the first record's UTM point, given back as latitude/longitude with more digits
+    # than the file prints (within its 6-decimal rounding of the printed values).
+    np.testing.assert_allclose(t.meta.origin_lla, (51.760643, -1.26125, 116.870901), rtol=0, atol=6e-7)
     np.testing.assert_allclose(t.positions_xyz_m[0], 0.0, atol=1e-9)
+    # Positions are the UTM columns about the first record: x easting, y northing, z = -down.
+    np.testing.assert_allclose(t.positions_xyz_m, np.column_stack([values[:, 6] - values[0, 6], values[:, 5] - values[0, 5],
+                                                                   values[0, 7] - values[:, 7]]), rtol=0, atol=1e-6)
     np.testing.assert_allclose(t.gps_lla, values[:, 2:5])
     np.testing.assert_allclose(t.headings_deg, np.degrees(values[:, 14]) % 360)
     np.testing.assert_allclose(t.orientations_wxyz, euler_zyx_to_wxyz(*values[:, 12:15].T), atol=1e-12)
-    assert "NED" in t.meta.frame and "ENU" in t.meta.frame
+    assert "NED" in t.meta.frame and "UTM" in t.meta.frame and "EPSG:32630" in t.meta.frame
     assert t.valid.all()
 
 
@@ -116,7 +122,16 @@ def test_explicit_origin_puts_two_traversals_in_one_frame(ins, shared_data: Path
     origin = list(first.meta.origin_lla)
     second = ins.load(shared_data / RUN_1202 / "gps" / "ins.csv", {"origin_lla": origin})
     assert second.meta.origin_lla == tuple(origin)
-    np.testing.assert_allclose(second.positions_xyz_m, lla_to_enu(second.gps_lla, tuple(origin)))
+    # The first run's origin projected back to UTM is its first record's northing/easting (to the µm) ...
+    e0, n0, _ = lla_to_utm(np.array([origin[0]]), np.array([origin[1]]), 32630)
+    lines = (shared_data / RUN_1210 / "gps" / "ins.csv").read_text().splitlines()
+    first = lines[1].split(",")
+    assert abs(e0[0] - float(first[6])) < 1e-6 and abs(n0[0] - float(first[5])) < 1e-6
+    # ... so the second run's positions are its UTM columns minus the first run's first record.
+    rows = [line.split(",") for line in (shared_data / RUN_1202 / "gps" / "ins.csv").read_text().splitlines()[1:]]
+    utm = np.array([[float(r[6]) - float(first[6]), float(r[5]) - float(first[5]), float(first[7]) - float(r[7])]
+                    for r in rows])
+    np.testing.assert_allclose(second.positions_xyz_m, utm, rtol=0, atol=1e-6)
     # Both runs start in the same car park, a few metres apart.
     assert 1.0 < np.linalg.norm(second.positions_xyz_m[0, :2]) < 30.0
 
@@ -163,7 +178,11 @@ def test_interpolates_at_image_timestamps_by_hand(ins, tmp_path: Path, shared_da
     q1 = q1 if np.dot(q0, q1) >= 0 else -q1
     mid = (q0 + q1) / np.linalg.norm(q0 + q1)
     assert min(np.abs(t.orientations_wxyz[2] - mid).max(), np.abs(t.orientations_wxyz[2] + mid).max()) < 1e-6
-    np.testing.assert_allclose(t.positions_xyz_m, lla_to_enu(t.gps_lla, t.meta.origin_lla))
+    # Positions: the UTM columns interpolated the same way, about the first record.
+    for i, ((_, k, _), f) in enumerate(zip(queries, fracs, strict=True)):
+        if t.valid[i]:
+            ne = values[k, [6, 5]] + f * (values[k + 1, [6, 5]] - values[k, [6, 5]]) - values[0, [6, 5]]
+            np.testing.assert_allclose(t.positions_xyz_m[i, :2], ne, rtol=0, atol=1e-6)
     assert t.images["stereo_centre"][1] == f"stereo/centre/{queries[1][0]}.png"
     assert set(t.images) == {"stereo_centre", "stereo_left", "stereo_right"}
 
@@ -183,6 +202,62 @@ def test_oracle_nearest_ins_rows_of_real_image_table(ins, tmp_path: Path, shared
     assert d[t.valid].max() < 0.5
     # The first image precedes the first INS record by 4.3 ms: flagged, not extrapolated.
     assert not t.valid[0] and t.valid[1:].all()
+
+
+def _sdk_style_utm(times: np.ndarray, values: np.ndarray, queries: list[int]) -> np.ndarray:
+    """An independent, loop-by-loop version of the RobotCar SDK's INS interpolation (with its integer
+    division fixed): for each query the two INS rows around it (bisect), then northing, easting and
+    down linearly at the fraction of the time between them. Returns (Q, 3) easting, northing, up."""
+    import bisect
+
+    out = []
+    for q in queries:
+        hi = min(max(bisect.bisect_right(times.tolist(), q), 1), len(times) - 1)
+        lo = hi - 1
+        f = (q - int(times[lo])) / (int(times[hi]) - int(times[lo]))
+        north, east, down = (values[lo, c] + f * (values[hi, c] - values[lo, c]) for c in (5, 6, 7))
+        out.append([east, north, -down])
+    return np.array(out)
+
+
+def test_steps_match_sdk_style_utm_interpolation_on_real_file(ins, tmp_path: Path, shared_data: Path) -> None:
+    """Per-step displacements at the real run's image timestamps and at every midpoint between INS
+    records agree with the SDK-style interpolation of the UTM columns to 1 mm (latitude/longitude,
+    rounded to 6 decimals, were off by up to ~0.1 m)."""
+    times, values = _real_rows(shared_data)
+    table = (shared_data / RUN_1210 / f"{Path(RUN_1210).name}.csv").read_text().splitlines()[1:]
+    image_us = [int(r.split(",")[0]) for r in table]
+    middles = ((times[:-1] + times[1:]) // 2).tolist()
+    for queries in (image_us[1:], middles):  # image_us[0] precedes the first record
+        path = _real_run(tmp_path / str(len(queries)), shared_data)
+        (path.parent.parent / "stereo.timestamps").write_text("".join(f"{u} 1\n" for u in queries))
+        t = ins.load(path, {})
+        assert t.valid.all() and len(t) == len(queries)
+        oracle = _sdk_style_utm(times, values, queries)
+        ours, theirs = np.diff(t.positions_xyz_m, axis=0), np.diff(oracle, axis=0)
+        assert np.abs(ours - theirs).max() <= 1e-3
+    # The same steps measured on latitude/longitude in ENU are off by centimetres: what this fixes.
+    enu_steps = np.diff(lla_to_enu(t.gps_lla, t.meta.origin_lla)[:, :2], axis=0)
+    assert np.abs(np.linalg.norm(enu_steps, axis=1) - np.linalg.norm(theirs[:, :2], axis=1)).max() > 0.02
+
+
+def test_real_1210_path_lengths_from_utm(ins, shared_data: Path) -> None:
+    t = ins.load(shared_data / RUN_1210 / "gps" / "ins.csv", {})
+    _, values = _real_rows(shared_data)
+    summary = summarize(t, type(ins))
+    en = values[:, [6, 5]]
+    ground = float(np.linalg.norm(np.diff(en, axis=0), axis=1).sum())
+    assert summary["path_length_ground_m"] == pytest.approx(ground, abs=1e-6)
+    assert 9_240 < summary["path_length_ground_m"] < 9_260  # about 9,251 m; lat/lon gave ~9,300 m
+    assert summary["path_length_3d_m"] > summary["path_length_ground_m"]  # altitude changes add to it
+    assert summary["ground_plane"] == "x-y (up +z)"
+
+
+def test_utm_columns_that_disagree_fall_back_to_latitude_longitude(ins, tmp_path: Path) -> None:
+    rows = [",".join(f if i not in (5, 6) else "0" for i, f in enumerate(r.split(","))) for r in _rows(4)]
+    t = ins.load(_write(tmp_path, "\n".join([HEADER, *rows]) + "\n"), {})
+    np.testing.assert_allclose(t.positions_xyz_m, lla_to_enu(t.gps_lla, t.meta.origin_lla))
+    assert any("positions from latitude/longitude" in n for n in t.meta.notes) and "ENU" in t.meta.frame
 
 
 def test_image_timestamps_from_image_folder(ins, tmp_path: Path) -> None:

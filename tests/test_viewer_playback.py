@@ -120,7 +120,8 @@ def live_session(demo: Path, tmp_path: Path) -> Iterator[Callable[[], Session]]:
 
     def open_session() -> Session:
         known = set(hub.sessions())
-        ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None)  # type: ignore[list-item]
+        ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,  # type: ignore[list-item]
+                     additional_headers=hub.upstream_headers())  # viser's port wants the proxy's key
         sockets.append(ws)
         _hello(ws)
         threading.Thread(target=drain, args=(ws,), daemon=True).start()

@@ -17,9 +17,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from odoviz_server.api.deps import MemoDep, SettingsDep, StoreDep
 from odoviz_server.curation import pipelines as curation
-from odoviz_server.curation.exports import Traversal, dumps, sampled_poses_record
+from odoviz_server.curation.exports import Traversal, sampled_poses_record
 from odoviz_server.curation.matching import Matches, MatchParams
 from odoviz_server.curation.pipelines import Sampling, sampled
+from odoviz_server.curation.text_exports import check_format, export_files, pick_file
 from odoviz_server.errors import ConfError
 from odoviz_server.model.columns import to_json
 from odoviz_server.model.memo import Memo
@@ -54,6 +55,13 @@ class ExportRequest(CurationRequest):
     """Body of ``POST /api/curation/export``."""
 
     kind: Literal["sampled_poses", "correspondences", "location_classes"]
+    format: Literal["json", "tum", "kitti", "kitti_times", "csv"] = Field(
+        default="json", description="json (the record), tum, kitti (poses), kitti_times (the KITTI times file) or "
+        "csv; location_classes: json or csv (docs/exports.md)")
+    side: Literal["reference", "target"] = Field(
+        default="target", description="correspondences in tum/kitti: the matched queries' reference poses or "
+        "their matches' poses (row i of one matches row i of the other)")
+    target_index: int = Field(default=0, ge=0, description="correspondences in tum/kitti: which of targets")
 
 
 @router.get("/trajectories/{traj_id}/sample", response_class=Response, responses=JSON)
@@ -93,10 +101,20 @@ async def locations(body: CurationRequest, store: StoreDep, memo: MemoDep, setti
 
 @router.post("/curation/export", response_class=Response, responses=JSON)
 async def export(body: ExportRequest, store: StoreDep, memo: MemoDep, settings: SettingsDep) -> Response:
-    """An export record (docs/exports.md) as a JSON download, with its provenance."""
+    """An export record (docs/exports.md) as a download: the JSON record with its provenance, or
+    one of its TUM, KITTI (poses, times) or CSV files."""
+    fmt = "kitti" if body.format == "kitti_times" else body.format
+    check_format(body.kind, fmt)  # before any work: a wrong format is the caller's mistake
+    pairs = body.kind == "correspondences" and fmt in ("tum", "kitti")
+    if pairs and body.target_index >= len(body.targets):
+        raise ConfError(f"target_index {body.target_index}: the request has {len(body.targets)} targets")
     record = await run_in_threadpool(build_export, memo, store, settings, body)
-    name = f"{body.kind}_{body.reference}.json"
-    return Response(dumps(record), media_type="application/json",
+    traversals = [] if body.kind == "location_classes" else _all_traversals(store, body)
+    files = await run_in_threadpool(export_files, record, traversals, fmt)
+    chosen = pick_file(files, times=body.format == "kitti_times", target=body.target_index, side=body.side,
+                       pairs=pairs)
+    name = chosen.name(f"{body.kind}_{body.reference}")
+    return Response(chosen.data, media_type=chosen.media_type,
                     headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
 
@@ -149,6 +167,12 @@ def _traversals(store: TrajectoryStore, body: CurationRequest,
     if need_targets and not body.targets:
         raise ConfError("targets: give at least one traversal to match against")
     return Traversal.of(store.get(body.reference)), [Traversal.of(store.get(t)) for t in body.targets]
+
+
+def _all_traversals(store: TrajectoryStore, body: CurationRequest) -> list[Traversal]:
+    """The request's traversals, reference first (the order of an export's provenance)."""
+    reference, targets = _traversals(store, body, need_targets=False)
+    return [reference, *targets]
 
 
 def _json(payload: dict[str, Any]) -> Response:

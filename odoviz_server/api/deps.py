@@ -11,6 +11,8 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
+from odoviz_server.api.auth_routes import current_user
+from odoviz_server.auth import User
 from odoviz_server.model.memo import Memo
 from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.registry import Registry
@@ -45,3 +47,5 @@ SettingsDep = Annotated[Settings, Depends(get_settings)]
 RegistryDep = Annotated[Registry, Depends(get_registry)]
 StoreDep = Annotated[TrajectoryStore, Depends(get_store)]
 MemoDep = Annotated[Memo, Depends(get_memo)]
+#: The logged-in user (docs/auth.md); None when the server runs with auth none.
+UserDep = Annotated[User | None, Depends(current_user)]

@@ -3,6 +3,9 @@
 * :class:`OdovizError` -> its ``http_status`` with ``to_dict()`` as JSON (ParseError: 422 with file,
   line and reason);
 * request validation -> 422 ``{"error": "ValidationError", "message", "detail"}``;
+* Starlette's HTTPException (unknown route, wrong method) -> its status, ``{"error", "message"}``;
+* an OSError a client's path can cause (ENAMETOOLONG, ELOOP, EACCES, ENOENT, ...) -> the PathError
+  (403) or NotFoundError (404) it amounts to;
 * anything else -> 500 ``{"error": "InternalError"}`` without a traceback (it goes to the log), and
   the server goes on serving.
 
@@ -12,14 +15,16 @@ relative to it, other absolute paths in a ParseError are cut to their file name.
 
 from __future__ import annotations
 
+import errno
 import logging
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from odoviz_server.errors import OdovizError
-from odoviz_server.paths import error_body
+from odoviz_server.errors import NotFoundError, OdovizError, PathError
+from odoviz_server.paths import error_body, relative_to_root
 
 log = logging.getLogger("odoviz_server.api")
 
@@ -28,6 +33,8 @@ def install_error_handlers(app: FastAPI) -> None:
     """Register the exception handlers on ``app``."""
     app.add_exception_handler(OdovizError, _odoviz_error)  # type: ignore[arg-type]
     app.add_exception_handler(RequestValidationError, _validation_error)  # type: ignore[arg-type]
+    app.add_exception_handler(StarletteHTTPException, _http_error)  # type: ignore[arg-type]
+    app.add_exception_handler(OSError, _os_error)  # type: ignore[arg-type]
     app.add_exception_handler(Exception, _unexpected_error)
 
 
@@ -39,7 +46,39 @@ async def _validation_error(request: Request, error: RequestValidationError) -> 
     detail = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")}
               for e in error.errors()]
     message = "; ".join(f"{'.'.join(map(str, d['loc']))}: {d['msg']}" for d in detail)
+    if any(d["type"] == "json_invalid" for d in detail):  # loc is ("body", <character offset>)
+        where = next(d["loc"][1] for d in detail if d["type"] == "json_invalid" and len(d["loc"]) > 1)
+        message = f"body: invalid JSON at character {where}"
     return JSONResponse({"error": "ValidationError", "message": message, "detail": detail}, status_code=422)
+
+
+#: Starlette's own HTTP errors (unknown route, wrong method, ...) -> the ``error`` name we answer.
+_HTTP_ERROR_NAMES = {400: "BadRequest", 401: "Unauthorized", 403: "Forbidden", 404: "NotFound",
+                     405: "MethodNotAllowed", 406: "NotAcceptable", 413: "LimitError", 415: "UnsupportedMediaType"}
+#: OSErrors a client's path can cause (a name over 255 bytes, a symlink loop, a file turned folder):
+#: they are answered like the typed error they amount to, never 500.
+_OS_ERRORS: dict[int, type[OdovizError]] = {errno.ENAMETOOLONG: PathError, errno.ELOOP: PathError,
+                                           errno.EACCES: PathError, errno.EPERM: PathError,
+                                           errno.ENOENT: NotFoundError, errno.ENOTDIR: NotFoundError}
+
+
+async def _http_error(request: Request, error: StarletteHTTPException) -> JSONResponse:
+    """Starlette's HTTPException (e.g. 404 for an unknown route, 405) in our ``{"error": ...}`` shape."""
+    name = _HTTP_ERROR_NAMES.get(error.status_code, "HTTPError")
+    return JSONResponse({"error": name, "message": str(error.detail)}, status_code=error.status_code,
+                        headers=getattr(error, "headers", None))
+
+
+async def _os_error(request: Request, error: OSError) -> JSONResponse:
+    kind = _OS_ERRORS.get(error.errno or 0)
+    if kind is None:
+        return await _unexpected_error(request, error)
+    data_root = request.app.state.settings.data_root
+    name = relative_to_root(data_root, error.filename) if isinstance(error.filename, str) else "a path"
+    if len(name) > 80:
+        name = name[:40] + "..." + name[-20:]
+    typed = kind(f"{name!r}: {error.strerror or 'cannot be opened'}")
+    return JSONResponse(error_body(typed, data_root), status_code=typed.http_status)
 
 
 async def _unexpected_error(request: Request, error: Exception) -> JSONResponse:

@@ -11,6 +11,7 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 
 from odoviz_server.api.deps import RegistryDep, SettingsDep, StoreDep
 from odoviz_server.errors import NotFoundError
+from odoviz_server.io import pending
 from odoviz_server.model.pose_images import (
     ImageCache,
     PoseImageRef,
@@ -43,6 +44,7 @@ ImageCacheDep = Annotated[ImageCache, Depends(get_image_cache)]
                              "description": f"the image; a placeholder has the header {PLACEHOLDER_HEADER}: 1"},
                        304: {"description": "unchanged since the ETag sent in If-None-Match"},
                        404: {"description": "unknown trajectory, or no image file and placeholder=false"},
+                       413: {"description": "an image over Settings.max_image_pixels (LimitError)"},
                        422: {"description": "index out of range, unknown camera, unreadable image"}})
 def pose_image_jpeg(
     traj_id: str, index: int, request: Request, store: StoreDep, settings: SettingsDep, cache: ImageCacheDep,
@@ -75,7 +77,8 @@ def _jpeg(ref: PoseImageRef, max_size: int | None, request: Request, cache: Imag
     headers = {"ETag": etag, "Cache-Control": "no-cache"}
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers=headers)
-    return Response(pose_jpeg(ref, max_size, cache), media_type="image/jpeg", headers=headers)
+    max_pixels = request.app.state.settings.max_image_pixels  # checked on the header, before decoding
+    return Response(pose_jpeg(ref, max_size, cache, max_pixels), media_type="image/jpeg", headers=headers)
 
 
 def raw_bayer_pattern(registry: Registry, relative: str) -> str | None:
@@ -98,6 +101,7 @@ def raw_bayer_pattern(registry: Registry, relative: str) -> str | None:
                        304: {"description": "unchanged since the ETag sent in If-None-Match"},
                        403: {"description": "a path leaving the data root"},
                        404: {"description": "no such file and placeholder=false"},
+                       413: {"description": "an image over Settings.max_image_pixels (LimitError)"},
                        422: {"description": "unreadable image, max_size out of range"}})
 def data_image_jpeg(
     path: str, request: Request, settings: SettingsDep, registry: RegistryDep, cache: ImageCacheDep,
@@ -108,7 +112,7 @@ def data_image_jpeg(
     """The image at data-root path ``path`` as ``image/jpeg`` (thumbnails with ``max_size``; raw
     mosaics, e.g. RobotCar's PNGs, demosaiced, see :func:`raw_bayer_pattern`)."""
     target = resolve_in_root(settings.data_root, path, must_exist=False)
-    if not target.is_file():
+    if not pending.ensure(target):  # a demo image not rendered yet is made now (io/pending.py)
         if not placeholder_image:
             raise NotFoundError(f"no image file {path}")
         return _placeholder(path, max_size)

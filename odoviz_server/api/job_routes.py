@@ -14,6 +14,9 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field
 
+from odoviz_server.api.deps import UserDep
+from odoviz_server.api.job_submit import submit_checked
+from odoviz_server.auth import Forbidden, User, may_modify
 from odoviz_server.jobs import JobRunner
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"])
@@ -48,12 +51,17 @@ def kinds(jobs: JobsDep) -> list[dict[str, Any]]:
     return jobs.kinds()
 
 
-@router.post("", status_code=202)
-async def submit(body: JobRequest, jobs: JobsDep) -> dict[str, Any]:
+@router.post("", status_code=202, responses={
+    413: {"description": "params over Settings.max_job_params_bytes (LimitError)"},
+    429: {"description": "Settings.max_queued_jobs queued jobs already (QueueFullError)"}})
+async def submit(body: JobRequest, jobs: JobsDep, user: UserDep, request: Request) -> dict[str, Any]:
     """Queue a job (202 with its record). 422 ConfError for an unknown kind or a bad parameter or
-    input (named); 403/404 for an input path outside the data root or missing; 501
-    MissingExtraError for a kind whose optional extra is not installed (it names the extra)."""
-    record = await run_in_threadpool(jobs.submit, body.kind, body.params, body.inputs)
+    input (named), an unknown parser, conf key or camera, an integer outside 64 bits; 403/404 for an
+    input path outside the data root or missing; 413 for params over the size limit; 429 when the
+    submitter's queue is full; 501 MissingExtraError for a kind whose optional extra is not
+    installed (it names the extra). See api/job_submit.py and docs/limits.md."""
+    record = await run_in_threadpool(submit_checked, request, jobs, body.kind, body.params, body.inputs,
+                                     None if user is None else user.name)
     return record.to_dict()
 
 
@@ -70,15 +78,19 @@ def get_job(job_id: str, jobs: JobsDep) -> dict[str, Any]:
     return jobs.get(job_id).to_dict()
 
 
-@router.post("/{job_id}/cancel")
-def cancel(job_id: str, jobs: JobsDep) -> dict[str, Any]:
-    """Cancel an active job; the record as it is now (a running job turns ``cancelled`` shortly)."""
+@router.post("/{job_id}/cancel", responses={403: {"description": "not your job (and not an admin)"}})
+def cancel(job_id: str, jobs: JobsDep, user: UserDep) -> dict[str, Any]:
+    """Cancel an active job; the record as it is now (a running job turns ``cancelled`` shortly).
+    403 Forbidden unless you submitted it or are an admin (with accounts; docs/auth.md)."""
+    _check_may_modify(jobs, job_id, user, "cancel")
     return jobs.cancel(job_id).to_dict()
 
 
-@router.delete("/{job_id}", status_code=204)
-def delete(job_id: str, jobs: JobsDep) -> Response:
-    """Forget a finished job and its files (409 JobStateError while it is queued or running)."""
+@router.delete("/{job_id}", status_code=204, responses={403: {"description": "not your job (and not an admin)"}})
+def delete(job_id: str, jobs: JobsDep, user: UserDep) -> Response:
+    """Forget a finished job and its files (409 JobStateError while it is queued or running;
+    403 Forbidden unless you submitted it or are an admin)."""
+    _check_may_modify(jobs, job_id, user, "delete")
     jobs.delete(job_id)
     return Response(status_code=204)
 
@@ -95,3 +107,12 @@ def result(job_id: str, jobs: JobsDep) -> dict[str, Any]:
 def result_file(job_id: str, path: str, jobs: JobsDep) -> FileResponse:
     """One file of a succeeded job's result folder (403 for a path leaving it, 409 unless succeeded)."""
     return FileResponse(jobs.result_file(job_id, path))
+
+
+def _check_may_modify(jobs: JobRunner, job_id: str, user: User | None, what: str) -> None:
+    """Forbidden (403) unless ``user`` may change job ``job_id`` (its submitter or an admin; anyone
+    without accounts). NotFoundError (404) for no such job."""
+    submitted_by = jobs.get(job_id).submitted_by
+    if not may_modify(user, submitted_by):
+        whose = f"{submitted_by}'s job" if submitted_by else "a job without a submitter"
+        raise Forbidden(f"only the job's submitter or an admin may {what} it ({whose})")

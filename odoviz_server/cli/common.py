@@ -15,18 +15,27 @@ from odoviz_server.errors import ConfError, OdovizError
 
 
 class ProgressBar:
-    """A one-line progress bar on a terminal stream; silent when the stream is not a terminal,
-    except for a final line, so logs and pipes stay clean."""
+    """A one-line progress bar on a terminal stream; when the stream is not a terminal, silent
+    except for a final line (so logs and pipes stay clean), or with ``lines`` one plain line per
+    tenth done (long work a log should show, e.g. building the demo)."""
 
-    def __init__(self, label: str, stream: TextIO = sys.stderr, width: int = 30) -> None:
-        self.label, self.stream, self.width = label, stream, width
+    def __init__(self, label: str, stream: TextIO = sys.stderr, width: int = 30, lines: bool = False) -> None:
+        self.label, self.stream, self.width, self.lines = label, stream, width, lines
         self.interactive = stream.isatty()
         self.started = time.perf_counter()
         self._last = -1.0
+        self._tenth = -1
 
     def __call__(self, fraction: float, message: str = "") -> None:
         fraction = min(max(fraction, 0.0), 1.0)
-        if not self.interactive or (fraction - self._last < 0.01 and fraction < 1.0):
+        if not self.interactive:
+            if self.lines and int(fraction * 10) > self._tenth:
+                self._tenth = int(fraction * 10)
+                elapsed = time.perf_counter() - self.started
+                self.stream.write(f"{self.label}: {fraction * 100:3.0f}% {message} ({elapsed:.1f} s)\n")
+                self.stream.flush()
+            return
+        if fraction - self._last < 0.01 and fraction < 1.0:
             return
         self._last = fraction
         filled = int(round(fraction * self.width))

@@ -19,6 +19,8 @@ from odoviz_server.model.thresholds import threshold_text
 #: CLI option -> MatchParams key (Eq. 3.1).
 MATCH_OPTIONS = {"alpha": "alpha", "beta": "beta", "tau_loss": "tau_loss", "tau_beta_d_m": "tau_beta_d_m",
                  "tau_beta_theta_deg": "tau_beta_theta_deg", "radius_m": "radius_m"}
+#: --format of sample and match (text_exports.FORMATS; written out so --help imports no numpy).
+POSE_FORMATS = ("json", "tum", "kitti", "csv")
 
 
 def add_curation_commands(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -28,6 +30,7 @@ def add_curation_commands(sub: Any, common: argparse.ArgumentParser) -> None:
     sample.add_argument("file", type=Path)
     _add_load_options(sample)
     _add_sampling_options(sample)
+    _add_format_option(sample, POSE_FORMATS)
     sample.set_defaults(command=cmd_sample)
 
     match = sub.add_parser("match", parents=[common],
@@ -38,6 +41,7 @@ def add_curation_commands(sub: Any, common: argparse.ArgumentParser) -> None:
     _add_sampling_options(match)
     match.add_argument("--all", action="store_true", help="use every valid pose of QUERY (no sampling)")
     _add_match_options(match)
+    _add_format_option(match, POSE_FORMATS)
     match.set_defaults(command=cmd_match)
 
     loc = sub.add_parser("locations", parents=[common],
@@ -52,6 +56,7 @@ def add_curation_commands(sub: Any, common: argparse.ArgumentParser) -> None:
     loc.add_argument("--g-minus", default="5", metavar="N",
                      help="classes within N of each other are not negatives for each other (default 5)")
     _add_match_options(loc)
+    _add_format_option(loc, ("json", "csv"))
     loc.set_defaults(command=cmd_locations)
 
 
@@ -60,7 +65,14 @@ def _add_load_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--conf", default=None, help="parser conf as JSON, for every file")
     p.add_argument("--base", type=Path, default=None,
                    help="write paths relative to this folder (the data root) where inside it (default: absolute)")
-    p.add_argument("--out", type=Path, required=True, help="export file to write (JSON)")
+    p.add_argument("--out", type=Path, required=True,
+                   help="export file to write (other files of a TUM/KITTI export are named after it)")
+
+
+def _add_format_option(p: argparse.ArgumentParser, formats: tuple[str, ...]) -> None:
+    p.add_argument("--format", default="json", choices=formats,
+                   help="json (the record, default), " + ", ".join(f for f in formats if f != "json")
+                   + " (docs/exports.md)")
 
 
 def _add_sampling_options(p: argparse.ArgumentParser) -> None:
@@ -78,13 +90,12 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
 
 def cmd_sample(args: argparse.Namespace) -> int:
     from odoviz_server.curation import pipelines as curation
-    from odoviz_server.curation.exports import write_export
 
     trav = _open_traversal(args, make_store(args), args.file)
     sampled = _sample(trav, args)
-    write_export(args.out, curation.sampled_export(trav, sampled, _base(args)))
+    written = _write(args, curation.sampled_export(trav, sampled, _base(args)), [trav])
     print(f"{args.file}: kept {len(sampled.indices)} of {len(trav.trajectory)} poses "
-          f"(every {sampled.every_m:g} m / {threshold_text(sampled.every_deg, 'inf')} deg) -> {args.out}")
+          f"(every {sampled.every_m:g} m / {threshold_text(sampled.every_deg, 'inf')} deg) -> {_names(written)}")
     return 0
 
 
@@ -92,7 +103,6 @@ def cmd_match(args: argparse.Namespace) -> int:
     import numpy as np
 
     from odoviz_server.curation import pipelines as curation
-    from odoviz_server.curation.exports import write_export
 
     params = _match_params(args)
     store = make_store(args)
@@ -106,17 +116,16 @@ def cmd_match(args: argparse.Namespace) -> int:
     bar = ProgressBar("match")
     matches = curation.match(reference, queries, targets, params, bar)
     bar.done(f"{len(queries)} queries x {len(targets)} traversals")
-    write_export(args.out, curation.correspondences_export(reference, targets, matches, sampling, params,
-                                                           args.camera, _base(args)))
+    record = curation.correspondences_export(reference, targets, matches, sampling, params, args.camera, _base(args))
+    written = _write(args, record, [reference, *targets])
     for path, m in zip(args.refs, matches, strict=True):
         print(f"{path}: {int(m.matched.sum())} of {len(queries)} queries matched")
-    print(f"wrote correspondences to {args.out}", file=sys.stderr)
+    print(f"wrote correspondences to {_names(written)}", file=sys.stderr)
     return 0
 
 
 def cmd_locations(args: argparse.Namespace) -> int:
     from odoviz_server.curation import pipelines as curation
-    from odoviz_server.curation.exports import write_export
 
     params = _match_params(args)
     store = make_store(args)
@@ -128,13 +137,24 @@ def cmd_locations(args: argparse.Namespace) -> int:
         g_plus=_integer("--g-plus", args.g_plus), g_minus=_integer("--g-minus", args.g_minus), params=params,
         camera=args.camera, base=_base(args), progress=bar)
     bar.done(f"{len(reference.trajectory)} reference poses x {len(targets)} traversals")
-    write_export(args.out, result.record)
+    written = _write(args, result.record, [reference, *targets])
     classes = result.classes
     print(f"{args.ref}: {classes.n_locations} locations in {len(classes)} classes, {int(classes.sizes().sum())} items")
     for path, m in zip(args.others, result.matches, strict=True):
         print(f"{path}: {int(m.matched.sum())} of {len(m.queries)} reference poses matched")
-    print(f"wrote location classes to {args.out}", file=sys.stderr)
+    print(f"wrote location classes to {_names(written)}", file=sys.stderr)
     return 0
+
+
+def _write(args: argparse.Namespace, record: dict[str, Any], traversals: list[Any]) -> list[Path]:
+    """Write ``record`` to --out in --format (TUM/KITTI may add files named after --out)."""
+    from odoviz_server.curation.text_exports import write_export_files
+
+    return write_export_files(args.out, record, traversals, args.format)
+
+
+def _names(paths: list[Path]) -> str:
+    return ", ".join(str(p) for p in paths)
 
 
 def _open_traversal(args: argparse.Namespace, store: Any, path: Path) -> Any:

@@ -10,6 +10,7 @@ returns at once unless ``--wait``.
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
 import time
@@ -36,6 +37,9 @@ def add_jobs_commands(sub: Any, common: argparse.ArgumentParser) -> None:
     where.add_argument("--data", type=Path, default=None, help="data root the inputs are in (default: $ODOVIZ_DATA or .)")
     where.add_argument("--server", default=None, metavar="URL",
                        help="use the HTTP API of a running server, e.g. http://127.0.0.1:8000")
+    where.add_argument("--token", default=None,
+                       help="with --server: API token sent as 'Authorization: Bearer' (default: $ODOVIZ_TOKEN; "
+                            "make one with `odoviz users token NAME`)")
     where.add_argument("--json", action="store_true", help="print JSON")
     jobs = sub.add_parser("jobs", parents=[common], help="compute jobs: kinds, submit, list, show, cancel, delete")
     jobs.set_defaults(command=lambda args: jobs.print_help())
@@ -106,8 +110,8 @@ class HttpJobs:
 
     remote = True
 
-    def __init__(self, url: str, timeout_s: float = 30.0) -> None:
-        self.base, self.timeout_s = url.rstrip("/"), timeout_s
+    def __init__(self, url: str, timeout_s: float = 30.0, token: str | None = None) -> None:
+        self.base, self.timeout_s, self.token = url.rstrip("/"), timeout_s, token
 
     def kinds(self) -> list[dict[str, Any]]:
         return self._call("GET", "/api/jobs/kinds")
@@ -133,8 +137,10 @@ class HttpJobs:
 
     def _call(self, method: str, path: str, body: Any = None) -> Any:
         data = None if body is None else orjson.dumps(body)
-        request = urllib.request.Request(self.base + path, data=data, method=method,
-                                         headers={"Content-Type": "application/json"})
+        headers = {"Content-Type": "application/json"}
+        if self.token:
+            headers["Authorization"] = f"Bearer {self.token}"
+        request = urllib.request.Request(self.base + path, data=data, method=method, headers=headers)
         try:
             with urllib.request.urlopen(request, timeout=self.timeout_s) as answer:  # noqa: S310 (user's URL)
                 body = answer.read()
@@ -150,7 +156,10 @@ class HttpJobs:
 
 
 def backend(args: argparse.Namespace) -> LocalJobs | HttpJobs:
-    return HttpJobs(args.server) if args.server else LocalJobs(args)
+    if not args.server:
+        return LocalJobs(args)
+    # The client's own credential, not a server setting: read here rather than by settings_from_env.
+    return HttpJobs(args.server, token=args.token or os.environ.get("ODOVIZ_TOKEN") or None)
 
 
 def _with_backend(func: Callable[[argparse.Namespace, Any], int]) -> Callable[[argparse.Namespace], int]:
@@ -233,8 +242,14 @@ def cmd_list(args: argparse.Namespace, jobs: Any) -> int:
     for r in records:
         note = r["error"] if r["status"] in ("failed", "cancelled", "interrupted") else r["message"]
         print(f"{r['id']}  {r['kind']:<10} {r['status']:<11} {r['progress'] * 100:5.1f}%  "
-              f"{(r['created_at'] or '')[:19]}  {note or ''}")
+              f"{(r['created_at'] or '')[:19]}  {where_ran(r):<28} {note or ''}")
     return 0
+
+
+def where_ran(record: dict[str, Any]) -> str:
+    """``executor@node`` of a record (``ray@10.0.0.7 (gpu1)``, ``local@server``; ``-`` before it started)."""
+    executor, node = record.get("executor"), record.get("node")
+    return f"{executor or '-'}@{node}" if node else (executor or "-")
 
 
 @_with_backend
@@ -243,8 +258,8 @@ def cmd_show(args: argparse.Namespace, jobs: Any) -> int:
     if args.json:
         return _print_json(record)
     for key in ("id", "kind", "status", "progress", "message", "params", "inputs", "created_at", "started_at",
-                "finished_at", "elapsed_s", "result_path", "summary", "error"):
-        value = record[key]
+                "finished_at", "elapsed_s", "result_path", "summary", "error", "executor", "node"):
+        value = record.get(key)
         print(f"{key:<12} {orjson.dumps(value).decode() if isinstance(value, dict | list) else value}")
     for line in record["log_tail"]:
         print(f"  | {line}")

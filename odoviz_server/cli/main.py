@@ -69,6 +69,11 @@ def build_parser() -> argparse.ArgumentParser:
                        help="data root to serve (default: the embedded demo, generated once)")
     serve.add_argument("--host", default=None, help="interface to bind (default 127.0.0.1)")
     serve.add_argument("--port", type=int, default=None, help="port (default 8000)")
+    serve.add_argument("--auth", choices=("auto", "none", "password"), default=None,
+                       help="accounts (docs/auth.md); default $ODOVIZ_AUTH or auto: password once a user exists, "
+                            "none on loopback without users")
+    serve.add_argument("--force-no-auth", action="store_true", default=None,
+                       help="allow --auth none on a non-loopback --host (a trusted network only)")
     serve.set_defaults(command=cmd_serve)
 
     plist = sub.add_parser("parsers", parents=[common], help="list the registered parsers")
@@ -97,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     from odoviz_server.cli.job_commands import add_jobs_commands
 
     add_jobs_commands(sub, common)
+    from odoviz_server.cli.users_commands import add_users_commands
+
+    add_users_commands(sub, common)
     return top
 
 
@@ -116,21 +124,31 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     from odoviz_server.app import create_app
 
-    settings = settings_from_args(args, data_root=args.data)
-    if args.data is None:
-        from odoviz_server.demo import default_demo_dir, generate
+    from odoviz_server.auth import mode_for_settings
 
-        bar = ProgressBar("demo data")
-        root = generate(default_demo_dir(settings), bar)
-        bar.done(f"ready at {root}")
-        settings = settings.model_copy(update={"data_root": root})
+    settings = settings_from_args(args, data_root=args.data)
+    chosen = {k: getattr(args, k) for k in ("auth", "force_no_auth") if getattr(args, k) is not None}
+    settings = settings.model_copy(update=chosen)
+    auth = mode_for_settings(settings)  # refuses auth none on a non-loopback host before anything starts
+    demo = None
+    if args.data is None:
+        from odoviz_server.cli.demo_serve import DemoServing  # text files now, images in the background
+
+        demo = DemoServing(settings)
+        settings = demo.settings
     elif not args.data.is_dir():
         raise ConfError(f"--data {args.data}: not a directory")
     app = create_app(settings)
+    if demo is not None:
+        demo.attach(app)
     print(f"odoviz-server {__version__}: serving {settings.data_root}", file=sys.stderr)
     print(f"open http://{settings.host}:{settings.port}/  (API docs: /docs)", file=sys.stderr)
     print(f"3D viewer: http://{settings.host}:{settings.port}/viewer/", file=sys.stderr)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning", ws_max_size=64 * 2**20)
+    print("accounts: " + ("on (log in; `odoviz users` manages them)" if auth == "password"
+                          else "off (auth none: anyone reaching the port is trusted)"), file=sys.stderr)
+    # uvicorn believes X-Forwarded-Proto/-For only from the same proxies as the session cookie's Secure flag.
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning", ws_max_size=64 * 2**20,
+                forwarded_allow_ips=settings.trusted_proxies)
     return 0
 
 
@@ -179,7 +197,7 @@ def cmd_parse(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from odoviz_server.demo import generate
 
-    bar = ProgressBar("demo data")
+    bar = ProgressBar("demo data", lines=True)
     root = generate(args.dir, bar)
     bar.done(f"written to {root}")
     return 0

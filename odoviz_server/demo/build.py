@@ -19,6 +19,7 @@ import numpy as np
 
 from odoviz_server.demo import datasets, pool, retrieval_example, robotcar, scenes
 from odoviz_server.demo.datasets import ImageBatch
+from odoviz_server.demo.lazy import LazyImages
 from odoviz_server.demo.world import World
 from odoviz_server.errors import PathError
 
@@ -70,8 +71,7 @@ def generate(dest: Path, progress: Progress | None = None, *, images: bool = Tru
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.building-", dir=dest.parent))
     try:
         contents = build_into(tmp, report, images=images, workers=workers)
-        marker = {"generator": GENERATOR, "version": scenes.DEMO_VERSION, "seed": scenes.SEED, "images": images,
-                  "contents": contents}
+        marker = _marker(contents, images)
         (tmp / MARKER).write_text(json.dumps(marker, indent=2, sort_keys=True) + "\n", encoding="utf-8")
         _install(tmp, dest, images)
     except BaseException:
@@ -79,6 +79,59 @@ def generate(dest: Path, progress: Progress | None = None, *, images: bool = Tru
         raise
     report(1.0, f"demo written to {dest}")
     return dest
+
+
+def generate_text_first(dest: Path, progress: Progress | None = None, *, workers: int | None = None
+                        ) -> LazyImages | None:
+    """Install the demo's text files in ``dest`` now (atomically, as :func:`generate` does) and
+    return its images still to make, or None when ``dest`` already holds the complete demo.
+
+    The text files take about 1 s; the images (tens of seconds) are made by the returned
+    :class:`~odoviz_server.demo.lazy.LazyImages`: ``start()`` renders them in the background and
+    makes any one at once when a reader asks for it. A demo left without its images (a server
+    stopped while rendering, or ``generate(images=False)``) is kept and completed, not rebuilt.
+
+    Raises:
+        PathError: as :func:`generate`.
+    """
+    dest = Path(dest)
+    report = progress or (lambda fraction, message: None)
+    if is_complete(dest, images=True):
+        report(1.0, f"demo already present in {dest}")
+        return None
+    if is_complete(dest, images=False):
+        marker = read_marker(dest) or {}
+        # The worlds and batches are rebuilt from the seed (the same bytes) in a scratch folder.
+        scratch = Path(tempfile.mkdtemp(prefix=f".{dest.name}.plan-", dir=dest.parent))
+        try:
+            worlds, batches, _ = write_text_files(scratch, _scaled(report, 0.0, 1.0))
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+        report(1.0, f"demo text files present in {dest}; images still to make")
+        return LazyImages(dest, worlds, batches, _marker(marker.get("contents", {}), images=True), workers)
+    _check_replaceable(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.building-", dir=dest.parent))
+    try:
+        worlds, batches, contents = write_text_files(tmp, _scaled(report, 0.0, 1.0))
+        (tmp / MARKER).write_text(json.dumps(_marker(contents, images=False), indent=2, sort_keys=True) + "\n",
+                                  encoding="utf-8")
+        _install(tmp, dest, images=False)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    report(1.0, f"demo text files written to {dest}; images follow")
+    return LazyImages(dest, worlds, batches, _marker(contents, images=True), workers)
+
+
+def _marker(contents: dict[str, Any], images: bool) -> dict[str, Any]:
+    return {"generator": GENERATOR, "version": scenes.DEMO_VERSION, "seed": scenes.SEED, "images": images,
+            "contents": contents}
+
+
+def _scaled(report: Progress, low: float, high: float) -> Progress:
+    """``report`` with the text phase's fractions (0–0.15 of the eager build) spread over [low, high]."""
+    return lambda fraction, message: report(low + (high - low) * min(fraction / 0.15, 1.0), message)
 
 
 def _check_replaceable(dest: Path) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import threading
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -29,8 +30,10 @@ _root = Path()
 _renderers: dict[tuple[str, object, str], Renderer] = {}
 
 
-def _init(worlds: Mapping[str, World], root: str) -> None:
+def _init(worlds: Mapping[str, World], root: str, nice: int = 0) -> None:
     global _root
+    if nice:
+        os.nice(nice)
     _worlds.clear()
     _worlds.update(worlds)
     _renderers.clear()
@@ -38,12 +41,15 @@ def _init(worlds: Mapping[str, World], root: str) -> None:
 
 
 def _render_piece(batch: ImageBatch) -> int:
-    """Render and write every frame of ``batch`` under the current root; return how many."""
+    """Render and write every frame of ``batch`` under the current root that is not there yet (one
+    the server made on request meanwhile, lazy.py, holds the same bytes); return how many frames."""
     key = (batch.world, batch.camera, batch.condition.name)
     renderer = _renderers.get(key)
     if renderer is None:
         renderer = _renderers[key] = Renderer(_worlds[batch.world], batch.camera, batch.condition)
     for i, rel in enumerate(batch.paths):
+        if (_root / rel).is_file():
+            continue
         img = renderer.render(batch.xy_m[i], float(batch.heading_rad[i]), [batch.seed, batch.offset + i])
         write_image(_root / rel, img, batch.encoding)
     return len(batch.paths)
@@ -59,7 +65,8 @@ def default_workers() -> int:
 
 
 def render_all(root: Path, worlds: Mapping[str, World], batches: Sequence[ImageBatch],
-               progress: Callable[[int, int], None], workers: int | None = None) -> int:
+               progress: Callable[[int, int], None], workers: int | None = None,
+               stop: threading.Event | None = None, nice: int = 0) -> int:
     """Render every frame of ``batches`` into files under ``root``; return the number written.
 
     Args:
@@ -68,6 +75,8 @@ def render_all(root: Path, worlds: Mapping[str, World], batches: Sequence[ImageB
         batches: what to render.
         progress: called with (frames done, frames in all) as pieces finish.
         workers: processes to use (default :func:`default_workers`; 1 renders in this process).
+        stop: when set, return after the piece being collected (the workers are terminated).
+        nice: added to the workers' niceness (rendering behind a server that must stay responsive).
     """
     pieces = [p for b in batches for p in b.split(PIECE)]
     total = sum(len(p.paths) for p in pieces)
@@ -78,13 +87,18 @@ def render_all(root: Path, worlds: Mapping[str, World], batches: Sequence[ImageB
     if workers == 1 or total < SERIAL_BELOW:
         _init(worlds, str(root))
         for piece in pieces:
+            if stop is not None and stop.is_set():
+                break
             done += _render_piece(piece)
             progress(done, total)
         return done
     # "spawn": a fresh interpreter per worker is safe even when the caller runs threads (a server).
     ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(min(workers, len(pieces)), initializer=_init, initargs=(dict(worlds), str(root))) as pool:
+    with ctx.Pool(min(workers, len(pieces)), initializer=_init,
+                  initargs=(dict(worlds), str(root), nice)) as pool:
         for n in pool.imap_unordered(_render_piece, pieces):
             done += n
             progress(done, total)
+            if stop is not None and stop.is_set():
+                break  # leaving the block terminates the workers
     return done

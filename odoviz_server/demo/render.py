@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from odoviz_server.demo.world import CANOPY, HEDGE, Boxes, World
+from odoviz_server.io.atomic import write_atomic
 
 #: Corner indices of the six faces of a box (see :meth:`Boxes.corners`): four sides, top, bottom.
 FACES = np.array([[0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7], [4, 5, 6, 7], [0, 3, 2, 1]])
@@ -325,5 +326,6 @@ def encode(rgb: np.ndarray, encoding: str) -> bytes:
 
 
 def write_image(path: Path, rgb: np.ndarray, encoding: str) -> None:
-    """Encode ``rgb`` (H, W, 3) and write it to ``path``."""
-    path.write_bytes(encode(rgb, encoding))
+    """Encode ``rgb`` (H, W, 3) and write it to ``path`` atomically: the server may read the demo's
+    images while they are being made (lazy.py), and must never see half a file."""
+    write_atomic(path, encode(rgb, encoding))

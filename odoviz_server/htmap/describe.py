@@ -20,6 +20,7 @@ from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from multiprocessing import get_context
 from pathlib import Path
 from typing import NamedTuple
@@ -35,6 +36,8 @@ from odoviz_server.model.pose_images import load_image
 
 Progress = Callable[[int, int], None]
 Cancel = Callable[[], bool]
+#: ``map(fn, items, chunk_size, cancel) -> fn(chunk) per chunk, in order`` (a job's ``env.map_chunks``).
+ChunkMap = Callable[..., Iterator[object]]
 #: Seconds between cancel checks while waiting for a worker.
 _POLL_S = 0.1
 
@@ -97,7 +100,7 @@ def describe_image(path: Path | str, image_id: int, conf: DescribeConf, bayer: s
 def iter_describe(paths: Sequence[Path | str], conf: DescribeConf,
                   bayer: str | Sequence[str | None] | None = None, workers: int = 1, chunk_size: int = 8,
                   progress: Progress | None = None, cancel: Cancel | None = None,
-                  mp_context: str = "spawn") -> Iterator[ImageRecord]:
+                  mp_context: str = "spawn", map_chunks: ChunkMap | None = None) -> Iterator[ImageRecord]:
     """Records of ``paths`` (image_id = position in ``paths``), yielded in image order.
 
     Args:
@@ -109,6 +112,8 @@ def iter_describe(paths: Sequence[Path | str], conf: DescribeConf,
         cancel: polled between images (and while waiting for workers); True stops the run, which then
             yields no more records (the caller knows it cancelled).
         mp_context: multiprocessing start method ("spawn" is safe inside a threaded server).
+        map_chunks: spreads the chunks instead of the process pool (a job's ``env.map_chunks`` on a
+            Ray cluster, docs/cluster.md); ``workers`` is then unused. Same records, same order.
 
     Raises:
         ConfError: bad workers/chunk_size, or a bayer sequence of the wrong length.
@@ -118,9 +123,13 @@ def iter_describe(paths: Sequence[Path | str], conf: DescribeConf,
     if not isinstance(workers, int) or workers < 1 or not isinstance(chunk_size, int) or chunk_size < 1:
         raise ConfError(f"workers and chunk_size must be integers >= 1, got {workers!r}, {chunk_size!r}")
     jobs = [(i, str(p), b) for i, (p, b) in enumerate(zip(paths, patterns, strict=True))]
-    serial = workers == 1 or not conf.needs_pixels or len(jobs) <= chunk_size
-    records = _serial(jobs, conf, cancel) if serial else _pooled(jobs, conf, workers, chunk_size, cancel,
-                                                                   mp_context)
+    serial = (workers == 1 and map_chunks is None) or not conf.needs_pixels or len(jobs) <= chunk_size
+    if serial:
+        records = _serial(jobs, conf, cancel)
+    elif map_chunks is not None:
+        records = _mapped(jobs, conf, chunk_size, cancel, map_chunks)
+    else:
+        records = _pooled(jobs, conf, workers, chunk_size, cancel, mp_context)
     for done, rec in enumerate(records, 1):
         yield rec
         if progress is not None:
@@ -167,10 +176,26 @@ def _init_worker(conf: DescribeConf) -> None:
 def _describe_chunk(jobs: list[_Job]) -> list[ImageRecord] | _Failed:
     if _WORKER_CONF is None:  # pragma: no cover - set by the pool initializer
         raise RuntimeError("describe worker used without its initializer")
+    return describe_chunk(_WORKER_CONF, jobs)
+
+
+def describe_chunk(conf: DescribeConf, jobs: list[_Job]) -> list[ImageRecord] | _Failed:
+    """The records of one chunk of ``(image_id, path, bayer)``; a ParseError as :class:`_Failed`."""
     try:
-        return [describe_image(path, i, _WORKER_CONF, bayer) for i, path, bayer in jobs]
+        return [describe_image(path, i, conf, bayer) for i, path, bayer in jobs]
     except ParseError as e:
         return _Failed(e.file, e.reason, e.line, e.field)
+
+
+def _mapped(jobs: list[_Job], conf: DescribeConf, chunk_size: int, cancel: Cancel | None,
+            map_chunks: ChunkMap) -> Iterator[ImageRecord]:
+    for result in map_chunks(partial(describe_chunk, conf), jobs, chunk_size, cancel):
+        if isinstance(result, _Failed):
+            raise ParseError(result.file, result.reason, result.line, result.field)
+        for rec in result:  # type: ignore[attr-defined]
+            if cancel is not None and cancel():
+                return
+            yield rec
 
 
 def _pooled(jobs: list[_Job], conf: DescribeConf, workers: int, chunk_size: int, cancel: Cancel | None,

@@ -33,7 +33,7 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from odoviz_server.errors import ConfError, ParseError
-from odoviz_server.htmap.describe import DescribeConf, iter_describe
+from odoviz_server.htmap.describe import ChunkMap, DescribeConf, iter_describe
 from odoviz_server.htmap.evaluate import evaluate_loops, fplc, location_stats, recall_at_100_precision
 from odoviz_server.htmap.global_descriptors import GlobalDescriptor, make_global_descriptor
 from odoviz_server.htmap.groundtruth import read_ground_truth
@@ -157,7 +157,8 @@ def run_htmap(images: Sequence[str | Path], *, names: Sequence[str] | None = Non
               workdir: Path, ground_truth: Path | None = None, margin: int = 10, t_ci: int = 5, workers: int = 1,
               progress: Progress | None = None, cancelled: Callable[[], bool] | None = None,
               log: Callable[[str], None] | None = None, sweep_param: str = "t_inliers",
-              loops_format: str = "sparse", include_active: bool = False) -> dict[str, Any]:
+              loops_format: str = "sparse", include_active: bool = False,
+              map_chunks: ChunkMap | None = None) -> dict[str, Any]:
     """Run HTMap on a sequence of images and evaluate it; returns the JSON-able summary.
 
     Args:
@@ -175,6 +176,8 @@ def run_htmap(images: Sequence[str | Path], *, names: Sequence[str] | None = Non
         log: receives one line per step. sweep_param: ``t_inliers`` or ``t_loop`` (verification off only).
         loops_format: ``sparse`` or ``dense`` (a processed file is always written too).
         include_active: count the active location in FPLC.
+        map_chunks: describes the images through it instead of ``workers`` processes (a job's
+            ``env.map_chunks`` on a Ray cluster; the same records in the same order).
 
     Raises:
         ConfError: bad parameters or sweep, no images. ParseError: a ground truth of another length.
@@ -198,7 +201,8 @@ def run_htmap(images: Sequence[str | Path], *, names: Sequence[str] | None = Non
     with tempfile.TemporaryDirectory(prefix=".htmap-records-", dir=workdir) as spill:
         t0 = time.perf_counter()
         share = 0.5 if conf.needs_pixels else 0.05
-        records = _describe(paths, shown, conf, bayer, workers, Path(spill) if local else None, share, report, stop)
+        records = _describe(paths, shown, conf, bayer, workers, Path(spill) if local else None, share, report, stop,
+                            map_chunks)
         t_describe = time.perf_counter() - t0
         say(f"described {len(records)} images in {t_describe:.2f} s ({gdesc.name}"
             f"{', FAST + ORB' if local else ''}, {workers} worker(s))")
@@ -267,7 +271,7 @@ def _ground_truth(path: Path | None, n: int) -> Loops | None:
 
 def _describe(paths: list[Path], names: list[str], conf: DescribeConf, bayer: str | Sequence[str | None] | None,
               workers: int, spill: Path | None, share: float, report: _Monotone,
-              stop: Callable[[], bool]) -> MemoryRecords | SpilledRecords:
+              stop: Callable[[], bool], map_chunks: ChunkMap | None = None) -> MemoryRecords | SpilledRecords:
     """Every image's record, in order; spilled to ``spill`` when it holds local features."""
     store: MemoryRecords | SpilledRecords = MemoryRecords() if spill is None else SpilledRecords(spill)
     n = len(paths)
@@ -276,7 +280,7 @@ def _describe(paths: list[Path], names: list[str], conf: DescribeConf, bayer: st
         report(share * done / total, f"described {done}/{total} images")
 
     with store.writing():
-        for rec in iter_describe(paths, conf, bayer, workers, progress=step, cancel=stop):
+        for rec in iter_describe(paths, conf, bayer, workers, progress=step, cancel=stop, map_chunks=map_chunks):
             store.add(replace(rec, name=names[rec.image_id]))
     if len(store) < n or stop():
         raise MappingCancelled(f"cancelled after describing {len(store)} of {n} images")

@@ -153,6 +153,52 @@ def require_increasing(path: Path, data: bytes, times: np.ndarray, field: str = 
                          line=line_of_row(data, row, skip_lines, comments), field=field)
 
 
+#: What a parser with a ``repeated_timestamps`` conf key does with a row whose timestamp equals the
+#: previous row's: keep both (evo does), drop the later row, or refuse the file.
+REPEAT_POLICIES = ("keep", "drop", "refuse")
+
+
+def check_time_order(path: Path, data: bytes, times: np.ndarray, policy: str = "refuse", field: str = "timestamp",
+                     *, skip_lines: int = 0, comments: str | None = None) -> tuple[np.ndarray | None, int]:
+    """Check that ``times`` (N,) never decrease, and apply ``policy`` to rows that repeat a timestamp.
+
+    Compare exact values (pass int64 nanoseconds or microseconds where the file has them).
+
+    Args:
+        policy: one of :data:`REPEAT_POLICIES` for a row whose time equals the previous row's.
+    Returns:
+        (keep, repeats): ``keep`` is None when every row stays, else the (N,) bool mask of the rows
+        to keep (``"drop"``: the first row of each run of equal timestamps); ``repeats`` is the
+        number of rows whose time equals the previous row's.
+    Raises:
+        ParseError: at the first row whose time is smaller than the previous row's (always), or at
+            the first repeat when ``policy`` is ``"refuse"``.
+    """
+    step = np.diff(times)
+    back = step < 0
+    if back.any():
+        row = int(np.argmax(back)) + 1
+        raise ParseError(path, f"timestamps must increase: {times[row]} follows {times[row - 1]} (time goes back)",
+                         line=line_of_row(data, row, skip_lines, comments), field=field)
+    same = step == 0
+    repeats = int(same.sum())
+    if repeats == 0 or policy == "keep":
+        return None, repeats
+    if policy == "refuse":
+        row = int(np.argmax(same)) + 1
+        raise ParseError(path, f"timestamps must increase: {times[row]} repeats the previous row's "
+                         f"(conf repeated_timestamps = 'refuse'; 'keep' or 'drop' loads the file)",
+                         line=line_of_row(data, row, skip_lines, comments), field=field)
+    return np.concatenate([[True], ~same]), repeats
+
+
+def repeat_note(repeats: int, policy: str) -> str:
+    """The summary note about ``repeats`` rows with a repeated timestamp under ``policy``."""
+    done = "kept (conf repeated_timestamps = 'keep')" if policy == "keep" else \
+        "dropped, the first row of each stamp kept (conf repeated_timestamps = 'drop')"
+    return f"{repeats} row{'s' if repeats != 1 else ''} repeat the previous row's timestamp: {done}"
+
+
 def _skip(data: bytes, skip_lines: int) -> bytes:
     start = 0
     for _ in range(skip_lines):
@@ -175,14 +221,25 @@ def _field_count_ok(body: bytes, rows: int, allowed: set[int], last_used: int, d
     return all(len(split_fields(line, delimiter)) in allowed for _, line in data_lines(body, comments))
 
 
+def _numeric_line(fields: list[str], allowed: set[int], usecols: Sequence[int]) -> bool:
+    """Whether ``fields`` has an allowed count and numbers in every used column."""
+    return len(fields) in allowed and all(is_number(fields[c]) for c in usecols if c < len(fields))
+
+
 def _raise_first_bad_line(path: Path, data: bytes, skip_lines: int, allowed: set[int], usecols: Sequence[int],
                           delimiter: str | None, comments: str | None, names: Sequence[str] | None) -> None:
     seen = False
     for number, line in data_lines(_skip(data, skip_lines), comments):
         seen = True
         fields = split_fields(line, delimiter)
+        want = " or ".join(str(n) for n in sorted(allowed))
+        if delimiter is None and "," in line and not _numeric_line(fields, allowed, usecols):
+            # A CSV forced into a whitespace format (e.g. EuRoC's data.csv with --parser tum) reads as
+            # one field, or as numbers with commas stuck to them: say what the file is instead.
+            raise ParseError(path, f"the file is comma-separated ({len(line.split(','))} fields between commas), "
+                             f"but this format has {want} fields separated by whitespace; choose the parser "
+                             "of the file's format", line=number + skip_lines)
         if len(fields) not in allowed:
-            want = " or ".join(str(n) for n in sorted(allowed))
             raise ParseError(path, f"expected {want} fields, found {len(fields)}", line=number + skip_lines)
         for col in usecols:
             try:
@@ -193,3 +250,45 @@ def _raise_first_bad_line(path: Path, data: bytes, skip_lines: int, allowed: set
                                  field=field) from None
     if not seen:
         raise ParseError(path, "no data lines")
+
+
+def require_complete_last_line(path: Path, data: bytes, *, delimiter: str | None = None, comments: str | None = None,
+                               names: Sequence[str] | None = None, window: int = 20) -> None:
+    """Raise ParseError when the file looks cut inside its last line (a copy or download that stopped).
+
+    Only a file that does not end with a newline is looked at. Its last data line is compared with up
+    to ``window`` data lines above it: fewer fields than all of them have, or a last number written
+    with fewer decimals or exponent digits than the same column uses on every one of them (a
+    fixed-format writer such as ``%e`` or ``%.6f``), means the last number was cut, e.g.
+    ``2.232970e+0`` below lines ending ``...e+00``. Files whose numbers vary in format (``%g``) are
+    not judged: a cut there cannot be told from a short number.
+    """
+    if not data or data.endswith((b"\n", b"\r")) or data[-1:].isspace():
+        return
+    start = max(len(data) - 65536, 0)  # only the tail is looked at: cheap on any file
+    lines = list(data_lines(data[start:], comments))[1 if start else 0:]  # the tail's first line may be partial
+    if len(lines) < 2:
+        return
+    number, last = lines[-1]
+    number += data.count(b"\n", 0, start)  # the tail's line numbers count from where it starts
+    above = [split_fields(line, delimiter) for _, line in lines[-1 - window:-1]]
+    fields = split_fields(last, delimiter)
+    counts = {len(f) for f in above}
+    if len(counts) == 1 and len(fields) < counts.pop():
+        raise ParseError(path, f"the last line has {len(fields)} fields where the lines above have {len(above[-1])}, "
+                         "and the file ends without a newline: it looks cut short (truncated)", line=number)
+    col = len(fields) - 1
+    shapes = {_number_shape(f[col]) for f in above if len(f) > col}
+    if len(shapes) == 1 and _number_shape(fields[col]) != next(iter(shapes)):
+        field = names[col] if names is not None and col < len(names) else f"column {col + 1}"
+        raise ParseError(path, f"the last number {fields[col][:40]!r} is written shorter than this column is on "
+                         f"every line above (e.g. {above[-1][col][:40]!r}), and the file ends without a newline: "
+                         "it looks cut short (truncated)", line=number, field=field)
+
+
+def _number_shape(text: str) -> tuple[int, bool, int]:
+    """(decimals, has an exponent, exponent digits) of a number as written: what a fixed-format
+    writer keeps the same on every line."""
+    mantissa, _, exponent = text.lower().partition("e")
+    decimals = len(mantissa.partition(".")[2]) if "." in mantissa else 0
+    return decimals, "e" in text.lower(), len(exponent.lstrip("+-"))

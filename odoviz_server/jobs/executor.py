@@ -21,6 +21,7 @@ import multiprocessing
 import os
 import queue
 import signal
+import socket
 import threading
 import time
 import weakref
@@ -28,11 +29,12 @@ from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any, Literal, Protocol
 
-from odoviz_server.errors import ConfError
-from odoviz_server.jobs.kinds import JobEnv
+from odoviz_server.errors import ConfError, OdovizError
+from odoviz_server.jobs.kinds import JobEnv, Resources
 from odoviz_server.jobs.worker import KindRef, worker_main
 
-__all__ = ["EventSink", "Executor", "JobHandle", "KindRef", "LocalExecutor", "Outcome", "TaskSpec"]
+__all__ = ["ClusterUnavailableError", "EventSink", "Executor", "JobHandle", "KindRef", "LocalExecutor", "Outcome",
+           "TaskSpec"]
 
 log = logging.getLogger("odoviz_server.jobs")
 POLL_S = 0.1  # how often a slot looks at its worker between messages (cancel deadline, death)
@@ -50,6 +52,8 @@ class TaskSpec:
         workdir: absolute path of the (existing, empty) work folder.
         output_file: absolute path that receives the job's stdout/stderr (and a fault's traceback).
         env: the server's settings and how a job builds the plugin registry (picklable).
+        resources: what the job needs on its node (a distributed executor requests it).
+        idempotent: the kind's :attr:`~odoviz_server.jobs.kinds.JobKind.idempotent` (retry after a lost node).
     """
 
     kind: KindRef
@@ -58,6 +62,14 @@ class TaskSpec:
     workdir: str
     output_file: str
     env: JobEnv
+    resources: Resources = Resources()
+    idempotent: bool = False
+
+
+class ClusterUnavailableError(OdovizError):
+    """The executor's cluster cannot take jobs (unreachable at submission, or ``ray`` not installed)."""
+
+    http_status = 503
 
 
 @dataclass(frozen=True)
@@ -72,7 +84,9 @@ class Outcome:
 class EventSink(Protocol):
     """What an executor reports to (the runner). Methods are called from executor threads."""
 
-    def started(self, job_id: str) -> None: ...
+    def started(self, job_id: str, node: str | None = None) -> None:
+        """The job began on ``node`` (where it runs, for the record: a host name or address)."""
+
     def progress(self, job_id: str, fraction: float, message: str) -> None: ...
     def log(self, job_id: str, line: str) -> None: ...
     def finished(self, job_id: str, outcome: Outcome) -> None: ...
@@ -122,11 +136,15 @@ _LIVE: weakref.WeakSet[LocalExecutor] = weakref.WeakSet()
 class LocalExecutor:
     """Jobs in worker processes on this machine, at most ``max_workers`` at a time.
 
+    Its ``name`` (``local``) goes into each record's ``executor`` column, this host's name into ``node``.
+
     Args:
         sink: receives the events.
         max_workers: concurrency bound (>= 1).
         grace_s: seconds between a cancel request and killing a job that ignores it.
     """
+
+    name = "local"
 
     def __init__(self, sink: EventSink, max_workers: int = 2, grace_s: float = 5.0) -> None:
         if max_workers < 1:
@@ -227,7 +245,7 @@ class LocalExecutor:
             if job.cancel_at is not None:
                 worker.cancel.set()
         worker.conn.send(("run", job_id, job.task))
-        self.sink.started(job_id)
+        self.sink.started(job_id, socket.gethostname())
         outcome = self._follow(worker, job_id, job)
         if not worker.process.is_alive() or outcome.error == _KILLED:
             with self._lock:

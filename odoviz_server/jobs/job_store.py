@@ -23,7 +23,7 @@ import orjson
 
 from odoviz_server.errors import ConfError, NotFoundError, OdovizError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: jobs.submitted_by (the account that submitted it; docs/auth.md)
 STATUSES = ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")
 ACTIVE = ("queued", "running")
 FINAL = ("succeeded", "failed", "cancelled", "interrupted")
@@ -35,7 +35,8 @@ CREATE TABLE jobs (
     id TEXT PRIMARY KEY, kind TEXT NOT NULL, params TEXT NOT NULL, inputs TEXT NOT NULL,
     status TEXT NOT NULL, progress REAL NOT NULL DEFAULT 0, message TEXT NOT NULL DEFAULT '',
     log_tail TEXT NOT NULL DEFAULT '[]', created_at REAL NOT NULL, started_at REAL, finished_at REAL,
-    result_path TEXT, summary TEXT, error TEXT, owner TEXT, cancel_requested INTEGER NOT NULL DEFAULT 0);
+    result_path TEXT, summary TEXT, error TEXT, owner TEXT, cancel_requested INTEGER NOT NULL DEFAULT 0,
+    submitted_by TEXT);
 CREATE INDEX jobs_by_created ON jobs (created_at);
 CREATE INDEX jobs_by_status ON jobs (status);
 CREATE TABLE runners (owner TEXT PRIMARY KEY, host TEXT NOT NULL, pid INTEGER NOT NULL, heartbeat_at REAL NOT NULL);
@@ -69,6 +70,12 @@ class JobRecord:
     error: str | None
     owner: str | None
     cancel_requested: bool
+    #: The user name of the account that submitted the job; None without accounts (auth none, the
+    #: local CLI, jobs from before schema 2). Not the runner ``owner`` token above.
+    submitted_by: str | None = None
+    #: Where the job ran: the executor (``local``, ``ray``) and its node (a host name or address).
+    executor: str | None = None
+    node: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able: times as ISO 8601 UTC strings, plus ``elapsed_s``; the owner token left out."""
@@ -119,6 +126,15 @@ class JobStore:
                     for statement in filter(str.strip, _SCHEMA.split(";")):
                         self._db.execute(statement)
                     self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+                elif version == 1:  # a database from before accounts: its jobs have no submitter
+                    self._db.execute("ALTER TABLE jobs ADD COLUMN submitted_by TEXT")
+                    self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+                # Where a job ran (docs/cluster.md): added when missing rather than by a schema version,
+                # so an older server still opens the file (it never reads these columns).
+                have = {row[1] for row in self._db.execute("PRAGMA table_info(jobs)")}
+                for column in ("executor", "node"):
+                    if column not in have:
+                        self._db.execute(f"ALTER TABLE jobs ADD COLUMN {column} TEXT")
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")
@@ -129,13 +145,15 @@ class JobStore:
             self._db.close()
 
     # -- records ---------------------------------------------------------------------------------
-    def create(self, kind: str, params: dict[str, Any], inputs: dict[str, str], owner: str | None) -> JobRecord:
-        """A new queued job with a fresh uuid4 hex id."""
+    def create(self, kind: str, params: dict[str, Any], inputs: dict[str, str], owner: str | None,
+               submitted_by: str | None = None) -> JobRecord:
+        """A new queued job with a fresh uuid4 hex id (``submitted_by``: the account, if any)."""
         job_id = uuid.uuid4().hex
         with self._lock:
             self._db.execute(
-                "INSERT INTO jobs (id, kind, params, inputs, status, created_at, owner) VALUES (?,?,?,?,?,?,?)",
-                (job_id, kind, _dumps(params), _dumps(inputs), "queued", time.time(), owner))
+                "INSERT INTO jobs (id, kind, params, inputs, status, created_at, owner, submitted_by) "
+                "VALUES (?,?,?,?,?,?,?,?)",
+                (job_id, kind, _dumps(params), _dumps(inputs), "queued", time.time(), owner, submitted_by))
         return self.get(job_id)
 
     def get(self, job_id: str) -> JobRecord:
@@ -223,7 +241,10 @@ class JobStore:
 
 
 def _dumps(value: Any) -> str:
-    return orjson.dumps(value, option=orjson.OPT_SERIALIZE_NUMPY).decode()
+    try:
+        return orjson.dumps(value, option=orjson.OPT_SERIALIZE_NUMPY).decode()
+    except orjson.JSONEncodeError as e:  # e.g. an integer beyond 64 bits: the caller's input, never a 500
+        raise ConfError(f"cannot store the job: {e}") from None
 
 
 def _record(row: sqlite3.Row) -> JobRecord:

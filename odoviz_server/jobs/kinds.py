@@ -9,7 +9,7 @@ between jobs and must be importable (or loadable from its plugin file) in a chil
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, ClassVar, Literal, Protocol
@@ -18,6 +18,7 @@ from pydantic import BaseModel, ValidationError
 
 from odoviz_server.errors import ConfError, MissingExtraError, OdovizError
 from odoviz_server.io.confined import ConfinedFiles
+from odoviz_server.jobs.job_refs import JobRef
 from odoviz_server.paths import resolve_in_root
 from odoviz_server.settings import Settings
 
@@ -66,6 +67,58 @@ class Reporter(Protocol):
         """Raise :class:`JobCancelled` when :meth:`cancelled` is true."""
 
 
+@dataclass(frozen=True)
+class Resources:
+    """What one job of a kind needs on the node that runs it (docs/cluster.md, "Resource requests").
+
+    The local executor ignores them (its bound is ``Settings.job_workers``); the Ray executor asks the
+    cluster's scheduler for them, so a job waits for a node that has them free.
+
+    Attributes:
+        cpus: CPU cores reserved for the job (fractions allowed: Ray's logical CPUs).
+        gpus: GPUs reserved (0: none; the job then sees no GPU, ``CUDA_VISIBLE_DEVICES`` empty).
+        memory_mb: memory reserved for scheduling, MiB (None: no reservation; nothing enforces it).
+        gpu_if_available: ask for ``gpus`` only when the cluster has GPUs at all, else run on CPU
+            (``device: auto``); False: ``gpus`` is a hard requirement (``device: cuda``).
+    """
+
+    cpus: float = 1.0
+    gpus: float = 0.0
+    memory_mb: int | None = None
+    gpu_if_available: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"cpus": self.cpus, "gpus": self.gpus, "memory_mb": self.memory_mb,
+                "gpu_if_available": self.gpu_if_available}
+
+    @classmethod
+    def for_device(cls, device: str, cpus: float = 1.0, memory_mb: int | None = None) -> Resources:
+        """A PyTorch job's request for its ``device`` parameter: ``cuda`` (or ``cuda:N``) needs a GPU,
+        ``auto`` takes one when the cluster has any (as locally it takes CUDA when present), else none."""
+        if device.startswith("cuda"):
+            return cls(cpus, 1.0, memory_mb)
+        if device == "auto":
+            return cls(cpus, 1.0, memory_mb, gpu_if_available=True)
+        return cls(cpus, 0.0, memory_mb)
+
+
+#: ``map(fn, items, chunk_size, cancelled) -> iterator of fn(chunk)``, in chunk order (see
+#: :meth:`JobEnv.map_chunks`). A distributed executor puts its own into the env a job sees.
+ChunkMap = Callable[[Callable[[list[Any]], Any], Sequence[Any], int, Callable[[], bool] | None], Iterator[Any]]
+
+
+def map_in_process(fn: Callable[[list[Any]], Any], items: Sequence[Any], chunk_size: int,
+                   cancelled: Callable[[], bool] | None = None) -> Iterator[Any]:
+    """The plain :data:`ChunkMap`: ``fn`` over consecutive chunks of ``items`` in this process; stops
+    (yields no more) once ``cancelled()`` is true."""
+    if chunk_size < 1:
+        raise ConfError(f"chunk_size must be >= 1, got {chunk_size}")
+    for lo in range(0, len(items), chunk_size):
+        if cancelled is not None and cancelled():
+            return
+        yield fn(list(items[lo:lo + chunk_size]))
+
+
 #: ``factory(plugin_dirs) -> Registry``: builds the plugin registry a job uses. It crosses into the
 #: worker process by pickling, so it must be a module-level function (the app passes
 #: ``odoviz_server.registry.build_registry``; the job framework sits below the registry and never imports it).
@@ -90,6 +143,25 @@ class JobEnv:
     settings: Settings
     registry_factory: RegistryFactory | None = None
     registry_cache: dict[tuple[Path, ...], Any] = field(default_factory=dict, compare=False, repr=False)
+    chunk_map: ChunkMap | None = field(default=None, compare=False, repr=False)
+
+    @property
+    def distributed(self) -> bool:
+        """Whether :meth:`map_chunks` spreads chunks over other processes or machines (the Ray executor)."""
+        return self.chunk_map is not None
+
+    def map_chunks(self, fn: Callable[[list[Any]], Any], items: Sequence[Any], chunk_size: int,
+                   cancelled: Callable[[], bool] | None = None) -> Iterator[Any]:
+        """``fn(chunk)`` for consecutive chunks of ``items`` (``chunk_size`` items each, the last
+        shorter), yielded in chunk order: with the Ray executor the chunks run as cluster tasks (``fn``
+        must be picklable: a module-level function or a ``functools.partial`` of one), otherwise one
+        after the other in this process. Either way the results are the same, in the same order.
+
+        Args:
+            cancelled: polled between chunks; once true no more results are yielded.
+        """
+        mapper = self.chunk_map or map_in_process
+        return mapper(fn, items, chunk_size, cancelled)
 
     @property
     def data_root(self) -> Path:
@@ -163,6 +235,8 @@ class JobKind:
         requires_extra: the optional extra the kind needs (a key of :data:`EXTRA_MODULES`, e.g.
             ``"train"`` for PyTorch), or None. Without it installed the kind is still listed, with
             ``available: false``, and a submission raises :class:`MissingExtraError`.
+        job_refs: parameters that name an earlier job whose result file the job reads (a job
+            as another job's input); checked at submission.
     """
 
     name: ClassVar[str] = ""
@@ -170,6 +244,14 @@ class JobKind:
     params_model: ClassVar[type[BaseModel] | None] = None
     inputs: ClassVar[tuple[InputSpec, ...]] = ()
     requires_extra: ClassVar[str | None] = None
+    #: What a job needs on the node that runs it (the Ray executor requests it; docs/cluster.md).
+    resources: ClassVar[Resources] = Resources()
+    #: Whether running the job again from an empty work folder gives the same result and has no
+    #: effect beyond it: then a job whose node died is retried once (docs/cluster.md, "Faults").
+    idempotent: ClassVar[bool] = False
+    #: Parameters naming an earlier job whose result the job reads (``job_refs.py``); the runner
+    #: checks them at submission.
+    job_refs: ClassVar[tuple[JobRef, ...]] = ()
 
     def check_available(self) -> None:
         """Raise :class:`MissingExtraError` when the kind's optional extra is not installed."""
@@ -197,6 +279,11 @@ class JobKind:
             problems = "; ".join(f"params.{'.'.join(map(str, err['loc']))}: {err['msg']}" for err in e.errors())
             raise ConfError(f"job kind {self.name!r}: {problems}") from None
 
+    def resources_for(self, params: Any) -> Resources:
+        """The resources a job with these (parsed) parameters needs; :attr:`resources` unless a kind
+        overrides it (e.g. a GPU only for ``device: cuda``)."""
+        return self.resources
+
     def params_schema(self) -> dict[str, Any]:
         """JSON schema of the parameters (empty object schema when there are none)."""
         if self.params_model is None:
@@ -208,7 +295,8 @@ class JobKind:
         extra = self.requires_extra
         return {"name": self.name, "description": self.description, "params_schema": self.params_schema(),
                 "inputs": [spec.to_dict() for spec in self.inputs], "requires_extra": extra,
-                "available": extra is None or missing_extra_module(extra) is None}
+                "available": extra is None or missing_extra_module(extra) is None,
+                "job_refs": [ref.to_dict() for ref in self.job_refs]}
 
     def run(self, params: Any, inputs: dict[str, Path], workdir: Path, reporter: Reporter) -> dict[str, Any]:
         """Do the work in ``workdir`` (an empty folder that becomes the result on success).

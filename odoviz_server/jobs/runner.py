@@ -37,6 +37,7 @@ from odoviz_server.jobs.executor import (
     Outcome,
     TaskSpec,
 )
+from odoviz_server.jobs.job_refs import check_job_refs
 from odoviz_server.jobs.job_store import (
     ACTIVE,
     FINAL,
@@ -96,8 +97,7 @@ class JobRunner:
             if kind.name in self._kinds and self._kinds[kind.name] is not kind:
                 raise PluginError(f"job kind {kind.name!r} registered twice")
             self._kinds[kind.name] = kind
-        workers = settings.job_workers
-        self._factory = executor_factory or (lambda sink: LocalExecutor(sink, workers, grace_s))
+        self._factory = executor_factory or default_executor_factory(settings, grace_s)
         self.owner = uuid.uuid4().hex
         self._lock = threading.Lock()
         self._live: dict[str, _Live] = {}
@@ -115,8 +115,8 @@ class JobRunner:
                 return
             self.store = JobStore(self.state_dir / "jobs.sqlite3")
             self.store.heartbeat(self.owner, socket.gethostname(), os.getpid())
+            self.executor = self._factory(self)  # before recovering: it may re-attach to running jobs
             self._recover(self.store)
-            self.executor = self._factory(self)
             self._flusher = threading.Thread(target=self._flush_loop, name="odoviz-job-flusher", daemon=True)
             self._started = True
             self._flusher.start()
@@ -128,8 +128,17 @@ class JobRunner:
                 return
             self._stopping = True
         self._exec().shutdown()
+        detached = bool(getattr(self._exec(), "detaches_on_shutdown", False))
         for record in self._db().list(ACTIVE, limit=1_000_000):
-            if record.owner == self.owner:
+            if record.owner != self.owner:
+                continue
+            if detached:  # its job runs on in the cluster; the next runner re-attaches to it
+                with self._lock:
+                    live = self._live.pop(record.id, None)
+                if live is not None:
+                    self._flush_one(record.id, live)
+                    live.log_file.close()
+            else:
                 self._finish(record.id, Outcome("failed", error="the server stopped"))
         self._wake.set()
         self._flusher.join(timeout=5.0)
@@ -143,9 +152,44 @@ class JobRunner:
             if row["owner"] not in live:
                 store.remove_runner(row["owner"])
         for record in store.orphans(live):
+            try:
+                if self._reattach(store, record):
+                    continue
+            except Exception:  # e.g. its parameters no longer parse: it cannot be followed
+                log.exception("job %s: re-attaching failed", record.id)
             why = "the server stopped before it started" if record.status == "queued" else \
                 "the server stopped while it ran"
             store.update(record.id, only_if=ACTIVE, status="interrupted", finished_at=now, error=why)
+
+    def _reattach(self, store: JobStore, record: JobRecord) -> bool:
+        """Follow an orphaned job again when this runner's executor still has it (a Ray job that
+        kept running while the server restarted, docs/cluster.md). Called with ``self._lock`` held."""
+        reattach = getattr(self.executor, "reattach", None)
+        executor_name = getattr(self.executor, "name", None)
+        if reattach is None or record.executor != executor_name or record.kind not in self._kinds:
+            return False
+        folder = self.job_dir(record.id)
+        log_path = folder / "log.txt"
+        try:
+            with log_path.open("rb") as f:
+                delivered = sum(1 for _ in f)
+        except OSError:
+            delivered = 0
+        task = self._task(self._kinds[record.kind](), record.params,
+                          {name: str(self.data_root / rel) for name, rel in record.inputs.items()}, folder)
+        live = _Live(log_path.open("a", encoding="utf-8", buffering=1), record.progress, record.message,
+                     deque(record.log_tail, maxlen=LOG_TAIL_LINES))
+        self._live[record.id] = live
+        if not store.update(record.id, only_if=ACTIVE, owner=self.owner) or not reattach(record.id, task, delivered):
+            del self._live[record.id]
+            live.log_file.close()
+            return False
+        log.info("job %s: re-attached (it ran on while the server restarted)", record.id)
+        return True
+
+    def _task(self, job: JobKind, raw: dict[str, Any], absolute: dict[str, str], folder: Path) -> TaskSpec:
+        return TaskSpec(KindRef.of(type(job)), raw, absolute, str(folder / "work"), str(folder / "output.txt"),
+                        self.env, resources=job.resources_for(job.parse_params(raw)), idempotent=type(job).idempotent)
 
     def _db(self) -> JobStore:
         self.start()
@@ -171,30 +215,39 @@ class JobRunner:
         return self._kinds[name]()
 
     def submit(self, kind: str, params: Mapping[str, Any] | None = None,
-               inputs: Mapping[str, str] | Sequence[str] | None = None) -> JobRecord:
+               inputs: Mapping[str, str] | Sequence[str] | None = None, submitted_by: str | None = None) -> JobRecord:
         """Validate and queue a job; returns its record (status ``queued``).
 
         Args:
             inputs: input name -> path relative to the data root, or paths in the kind's declared order.
+            submitted_by: the account submitting it (None without accounts); only it or an admin
+                may cancel or delete the job (checked by the API, docs/auth.md).
         Raises:
             ConfError: unknown kind, bad parameter (named), unknown or missing input.
+            NotFoundError / JobStateError: a parameter naming another job (``JobKind.job_refs``)
+                names none, or one without a result yet.
             PathError / NotFoundError: an input path outside the data root, or missing.
         """
         job = self.kind(kind)
         raw = plain_params(dict(params or {}))
-        job.parse_params(raw)  # validation only: the worker parses again from the stored JSON
+        parsed = job.parse_params(raw)  # validation only: the worker parses again from the stored JSON
+        check_job_refs(kind, job.job_refs, parsed, self._db().get, self.state_dir)
         relative, absolute = resolve_inputs(job, inputs, self.data_root)
         store = self._db()
         if self._stopping:
             raise JobStateError("the job runner is stopping")
-        record = store.create(kind, raw, relative, self.owner)
+        record = store.create(kind, raw, relative, self.owner, submitted_by)
         folder = self.job_dir(record.id)
         (folder / "work").mkdir(parents=True)
         with self._lock:
             self._live[record.id] = _Live((folder / "log.txt").open("a", encoding="utf-8", buffering=1))
-        task = TaskSpec(KindRef.of(type(job)), raw, absolute, str(folder / "work"), str(folder / "output.txt"),
-                        self.env)
-        self._exec().submit(record.id, task)
+        executor = self._exec()
+        store.update(record.id, executor=getattr(executor, "name", type(executor).__name__))
+        try:
+            executor.submit(record.id, self._task(job, raw, absolute, folder))
+        except Exception as e:  # e.g. the cluster unreachable: the job ends now, never stays queued
+            self._finish(record.id, Outcome("failed", error=f"not submitted: {e}"))
+            raise
         return store.get(record.id)
 
     def get(self, job_id: str) -> JobRecord:
@@ -273,8 +326,8 @@ class JobRunner:
         return sorted(p.relative_to(base).as_posix() for p in base.rglob("*") if p.is_file())
 
     # -- executor events (EventSink) -------------------------------------------------------------
-    def started(self, job_id: str) -> None:
-        self._db().update(job_id, only_if=("queued",), status="running", started_at=time.time())
+    def started(self, job_id: str, node: str | None = None) -> None:
+        self._db().update(job_id, only_if=("queued",), status="running", started_at=time.time(), node=node)
 
     def progress(self, job_id: str, fraction: float, message: str) -> None:
         with self._lock:
@@ -283,6 +336,7 @@ class JobRunner:
                 live.progress, live.message, live.dirty = fraction, message[:200], True
 
     def log(self, job_id: str, line: str) -> None:
+        line = self.shown(line)
         with self._lock:
             live = self._live.get(job_id)
             if live is not None:
@@ -293,13 +347,25 @@ class JobRunner:
     def finished(self, job_id: str, outcome: Outcome) -> None:
         self._finish(job_id, outcome)
 
+    def shown(self, text: str) -> str:
+        """``text`` (a job's error or log line) with absolute server paths cut: paths in the data root
+        become data-root paths (as the API shows them), paths in the state folder ``<state>/...``."""
+        prefixes: list[tuple[str, str]] | None = getattr(self, "_shown_prefixes", None)
+        if prefixes is None:  # resolved once (symlinks); the longer first, as one folder may hold the other
+            pairs = {str(p).rstrip("/") + "/": shown for folder, shown in ((self.data_root, ""),
+                     (self.state_dir, "<state>/")) for p in (folder, folder.resolve())}
+            prefixes = self._shown_prefixes = sorted(pairs.items(), key=lambda kv: -len(kv[0]))
+        for prefix, shown in prefixes:
+            text = text.replace(prefix, shown)
+        return text
+
     # -- internals -------------------------------------------------------------------------------
     def _finish(self, job_id: str, outcome: Outcome) -> None:
         folder, store = self.job_dir(job_id), self._db()
         if outcome.error is not None and outcome.error.startswith("worker process died"):
             self._copy_output_tail(job_id)
         status: str = outcome.status
-        error, extra = outcome.error, dict[str, Any]()
+        error, extra = (None if outcome.error is None else self.shown(outcome.error)), dict[str, Any]()
         if status == "succeeded":
             try:
                 os.rename(folder / "work", folder / "result")  # the one step that publishes a result
@@ -348,6 +414,9 @@ class JobRunner:
             except Exception:  # e.g. the database locked for longer than its timeout: try again next tick
                 log.exception("job runner: periodic update failed")
 
+    def _flush_one(self, job_id: str, live: _Live) -> None:
+        self._db().update(job_id, only_if=ACTIVE, progress=live.progress, message=live.message, log_tail=list(live.tail))
+
     def _flush(self) -> None:
         with self._lock:
             due = {job_id: (live.progress, live.message, list(live.tail))
@@ -356,6 +425,18 @@ class JobRunner:
                 self._live[job_id].dirty = False
         for job_id, (fraction, message, tail) in due.items():
             self._db().update(job_id, only_if=ACTIVE, progress=fraction, message=message, log_tail=tail)
+
+
+def default_executor_factory(settings: Settings, grace_s: float) -> ExecutorFactory:
+    """The executor ``settings.executor`` names: :class:`LocalExecutor` (``job_workers`` processes) or
+    the Ray executor on ``settings.ray_address`` (docs/cluster.md)."""
+    if settings.executor == "ray":
+        from odoviz_server.jobs.ray_executor import RayExecutor
+
+        address = settings.ray_address
+        return lambda sink: RayExecutor(sink, address, grace_s)
+    workers = settings.job_workers
+    return lambda sink: LocalExecutor(sink, workers, grace_s)
 
 
 def _runner_alive(row: Mapping[str, Any], host: str, now: float) -> bool:

@@ -26,7 +26,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import orjson
 
@@ -79,10 +79,16 @@ class KindRef:
         return obj
 
 
+class Channel(Protocol):
+    """Where a worker's messages go: the pipe to the server, or the buffer of a Ray job actor."""
+
+    def send(self, message: Any) -> None: ...
+
+
 class PipeReporter:
     """The job's :class:`~odoviz_server.jobs.kinds.Reporter`: progress and log lines to the parent."""
 
-    def __init__(self, conn: Connection, cancel_event: Any, env: JobEnv) -> None:
+    def __init__(self, conn: Channel, cancel_event: Any, env: JobEnv) -> None:
         self.conn, self._cancel, self.env = conn, cancel_event, env
         self._last_sent = 0.0
         self._pending: tuple[float, str] | None = None
@@ -141,11 +147,13 @@ def worker_main(conn: Connection, cancel_event: Any, parent_pid: int) -> None:
             return
 
 
-def run_task(conn: Connection, cancel_event: Any, task: TaskSpec,
+def run_task(conn: Channel, cancel_event: Any, task: TaskSpec,
              registries: dict[tuple[Path, ...], Any] | None = None) -> tuple[str, Any]:
     """Run one job; the closing message to send.
 
     Args:
+        conn: receives the progress and log messages (a pipe here; a Ray job actor's buffer there).
+        cancel_event: ``is_set()`` true once cancel is asked (multiprocessing or threading Event).
         registries: the worker's registry cache (plugin folders -> registry), so a registry the
             job builds with ``reporter.env.registry()`` is reused by the worker's later jobs.
     """

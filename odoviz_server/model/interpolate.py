@@ -28,9 +28,12 @@ class Bracket:
 
 
 def bracket(record_times: np.ndarray, query_times: np.ndarray) -> Bracket:
-    """Locate ``query_times`` (Q,) among strictly increasing ``record_times`` (R,), R >= 1.
+    """Locate ``query_times`` (Q,) among non-decreasing ``record_times`` (R,), R >= 1.
 
     Integer (µs) inputs stay exact: differences are taken in int64 before converting to float.
+    Where records repeat a timestamp (TUM and EuRoC files may), a query at that time takes the
+    *later* of the rows that share it (fraction 0 on the last of them, or 1 towards it at the end
+    of the records), never a division by a zero time span.
     """
     rec = np.asarray(record_times)
     qry = np.asarray(query_times)
@@ -42,7 +45,10 @@ def bracket(record_times: np.ndarray, query_times: np.ndarray) -> Bracket:
     upper = np.clip(np.searchsorted(rec, qry, side="right"), 1, len(rec) - 1)
     lower = upper - 1
     span = (rec[upper] - rec[lower]).astype(np.float64)
-    frac = (qry - rec[lower]).astype(np.float64) / span
+    offset = (qry - rec[lower]).astype(np.float64)
+    # A zero span only occurs at the ends (between two equal records searchsorted never stops):
+    # at or past the later record take it (1), before the first take the first (0).
+    frac = np.divide(offset, span, out=(offset >= 0).astype(np.float64), where=span > 0)
     return Bracket(lower.astype(np.int64), np.clip(frac, 0.0, 1.0), in_span)
 
 

@@ -115,9 +115,25 @@ class Parser(ABC):
     default_conf: ClassVar[Mapping[str, Any]] = {}
     default_offsets: ClassVar[Offsets] = Offsets()
     default_sampling: ClassVar[SamplingDefaults] = SamplingDefaults(every_m=10.0)
+    #: The frame's up axis, one of :data:`UP_AXES` (``"+z"`` for ENU, ``"-y"`` for a camera frame with
+    #: y down such as KITTI's). A subclass that sets it gets the matching :attr:`ground_axes`.
+    up_axis: ClassVar[str] = "+z"
     #: The two position axes spanning the ground plane (distances ignore the third): x-y for ENU
-    #: frames, x-z for KITTI's camera frame.
+    #: frames, x-z for KITTI's camera frame. Derived from :attr:`up_axis` unless set as well.
     ground_axes: ClassVar[tuple[int, int]] = (0, 1)
+    #: Allowed values of conf keys whose value is one of a few words, e.g.
+    #: ``{"up_axis": UP_AXES}``; :meth:`resolve_conf` refuses anything else.
+    conf_choices: ClassVar[Mapping[str, tuple[Any, ...]]] = {}
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "up_axis" in cls.__dict__:
+            derived = ground_axes_for(cls.up_axis)
+            if "ground_axes" not in cls.__dict__:
+                cls.ground_axes = derived
+            elif tuple(sorted(cls.ground_axes)) != derived:
+                raise TypeError(f"parser {cls.__name__}: ground_axes {cls.ground_axes} contradict up_axis "
+                                f"{cls.up_axis!r}")
 
     def __init__(self, files: ConfinedFiles | None = None) -> None:
         if files is not None:
@@ -190,7 +206,34 @@ class Parser(ABC):
                 known = ", ".join(sorted(cls.default_conf)) or "none"
                 raise ConfError(f"parser {cls.name!r}: unknown conf key {key!r} (known: {known})")
             merged[key] = _coerce(cls.name, key, cls.default_conf[key], value)
+        for key, allowed in cls.conf_choices.items():
+            if key in merged and merged[key] not in allowed:
+                words = ", ".join(repr(a) for a in allowed)
+                raise ConfError(f"parser {cls.name!r}: conf key {key!r} must be one of {words}, got {merged[key]!r}")
         return merged
+
+    @classmethod
+    def up_axis_for(cls, conf: Mapping[str, Any] | None) -> str:
+        """The up axis of a file loaded with ``conf``: the conf's ``up_axis`` where the parser has that
+        key (formats whose frame is unknown, e.g. TUM), else the declared :attr:`up_axis`."""
+        if conf and "up_axis" in cls.default_conf and conf.get("up_axis"):
+            return str(conf["up_axis"])
+        return cls.up_axis
+
+    @classmethod
+    def ground_axes_of(cls, conf: Mapping[str, Any] | None) -> tuple[int, int]:
+        """The ground-plane axes of a file loaded with ``conf`` (see :meth:`up_axis_for`); a parser
+        that set only :attr:`ground_axes` keeps them."""
+        up = cls.up_axis_for(conf)
+        return ground_axes_for(up) if up != cls.up_axis else (int(cls.ground_axes[0]), int(cls.ground_axes[1]))
+
+    @classmethod
+    def ground_plane_of(cls, conf: Mapping[str, Any] | None) -> str:
+        """How summaries name that plane, e.g. ``"x-z (up -y)"`` (without the up axis when the
+        parser declared only :attr:`ground_axes`)."""
+        a, b = cls.ground_axes_of(conf)
+        up = cls.up_axis_for(conf)
+        return f"{'xyz'[a]}-{'xyz'[b]}" + (f" (up {up})" if ground_axes_for(up) == (a, b) else "")
 
     @classmethod
     def info(cls, plugin: str = "") -> ParserInfo:
@@ -201,6 +244,25 @@ class Parser(ABC):
             default_offsets=asdict(cls.default_offsets), default_sampling=cls.default_sampling.to_dict(),
             plugin=plugin,
         )
+
+
+#: The up axes a frame may declare: a sign and an axis (the sign says which way is up; the ground plane
+#: is the other two axes either way).
+UP_AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
+
+
+def ground_axes_for(up_axis: str) -> tuple[int, int]:
+    """The (sorted) position axes spanning the ground plane of a frame whose up axis is ``up_axis``
+    (one of :data:`UP_AXES`): ``"+z"`` -> ``(0, 1)`` (x-y), ``"-y"`` -> ``(0, 2)`` (x-z).
+
+    Raises:
+        ConfError: ``up_axis`` is not one of :data:`UP_AXES`.
+    """
+    if up_axis not in UP_AXES:
+        raise ConfError(f"up axis must be one of {', '.join(UP_AXES)}, got {up_axis!r}")
+    up = "xyz".index(up_axis[1])
+    first, second = (a for a in range(3) if a != up)
+    return first, second
 
 
 def _coerce(parser: str, key: str, default: Any, value: Any) -> Any:

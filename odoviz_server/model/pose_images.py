@@ -15,8 +15,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from odoviz_server.errors import ConfError, NotFoundError, ParseError, PathError
+from odoviz_server.errors import ConfError, LimitError, NotFoundError, ParseError, PathError
+from odoviz_server.io.image_size import image_size
+from odoviz_server.io import pending
 from odoviz_server.model.trajectory_store import LoadedTrajectory
+from odoviz_server.settings import DEFAULT_MAX_IMAGE_PIXELS
 
 #: Bayer pattern (sensor order of the top-left 2×2 cell, row by row) -> OpenCV conversion. OpenCV
 #: names its codes from the second row and column of the mosaic, so a GBRG sensor is "BayerGR".
@@ -32,26 +35,46 @@ JPEG_QUALITY = 90
 
 
 # -- reading ---------------------------------------------------------------------------------------
-def load_image(path: Path, bayer: str | None) -> np.ndarray:
+def load_image(path: Path, bayer: str | None, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
     """The image at ``path`` as (H, W, 3) RGB uint8.
 
     Single-channel 8- or 16-bit images are demosaiced when ``bayer`` names their pattern (see
     :data:`BAYER_TO_RGB`), else repeated to 3 grey channels; colour images (e.g. a pre-rectified
-    ``.jpg``) ignore ``bayer``; alpha is dropped; 16-bit values are scaled by 255/65535.
+    ``.jpg``) ignore ``bayer``; alpha is dropped; 16-bit values are scaled by 255/65535. Its size is
+    read from the header first (:func:`check_pixels`): nothing over ``max_pixels`` is decoded.
 
     Raises:
         NotFoundError: no such file.
+        LimitError: more than ``max_pixels`` pixels (``Settings.max_image_pixels``).
         ParseError: OpenCV cannot decode it, or its pixel type is not 8/16-bit with 1, 3 or 4 channels.
         ConfError: ``bayer`` is not one of :data:`BAYER_TO_RGB`.
     """
     if bayer is not None and bayer not in BAYER_TO_RGB:
         raise ConfError(f"unknown Bayer pattern {bayer!r} (known: {', '.join(BAYER_TO_RGB)})")
-    if not path.is_file():
+    if not pending.ensure(path):  # a demo image not rendered yet is made now (io/pending.py)
         raise NotFoundError(f"{path}: no such image file")
+    check_pixels(path, max_pixels)
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise ParseError(path, "not an image OpenCV can decode")
     return to_rgb8(raw, bayer, path)
+
+
+def check_pixels(path: Path, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> tuple[int, int]:
+    """(width, height) of the image file ``path`` from its header, when it has at most ``max_pixels``.
+
+    Raises:
+        LimitError (413): more pixels, naming the limit and ``Settings.max_image_pixels``.
+        ParseError: a header that cannot be read (a format :mod:`odoviz_server.io.image_size` does not know).
+    """
+    try:
+        width, height = image_size(path)
+    except OSError:
+        raise NotFoundError(f"{path.name}: cannot open the image file") from None
+    if width * height > max_pixels:
+        raise LimitError(f"image {path.name!r} ({width}x{height} = {width * height} pixels)", max_pixels,
+                         "max_image_pixels", "ODOVIZ_MAX_IMAGE_PIXELS", "pixels")
+    return width, height
 
 
 def to_rgb8(raw: np.ndarray, bayer: str | None, path: Path | str = "<image>") -> np.ndarray:
@@ -131,7 +154,7 @@ class PoseImageRef:
 
     @property
     def exists(self) -> bool:
-        return self.path is not None and self.path.is_file()
+        return self.path is not None and pending.ensure(self.path)
 
 
 def cameras_of(loaded: LoadedTrajectory) -> tuple[str, ...]:
@@ -236,18 +259,20 @@ class ImageCache:
         return len(self._items)
 
 
-def pose_jpeg(ref: PoseImageRef, max_size: int | None, cache: ImageCache | None = None) -> bytes:
+def pose_jpeg(ref: PoseImageRef, max_size: int | None, cache: ImageCache | None = None,
+              max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> bytes:
     """JPEG bytes of the existing image ``ref`` fitted to ``max_size``, through ``cache``.
 
     Raises:
         NotFoundError: the file is missing. ParseError: it cannot be decoded.
+        LimitError: it has more than ``max_pixels`` pixels (checked before decoding).
     """
     if ref.path is None:
         raise NotFoundError(ref.name)
     key = ImageCache.key(ref.path, ref.bayer, max_size) if cache is not None else None
     if cache is not None and key is not None and (hit := cache.get(key)) is not None:
         return hit
-    data = encode_jpeg(fit(load_image(ref.path, ref.bayer), max_size))
+    data = encode_jpeg(fit(load_image(ref.path, ref.bayer, max_pixels), max_size))
     if cache is not None and key is not None:
         cache.put(key, data)
     return data

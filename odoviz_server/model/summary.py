@@ -2,26 +2,42 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
-from odoviz_server.model.geo import path_length_m
 from odoviz_server.model.parser_base import Parser
 from odoviz_server.model.trajectory import Trajectory
 
 
-def summarize(trajectory: Trajectory, parser: type[Parser]) -> dict[str, Any]:
-    """JSON-able facts about ``trajectory``: pose count, time span, path length, bounding box, ...
+def path_lengths_m(positions_xyz_m: np.ndarray, ground_axes: tuple[int, int]) -> tuple[float, float]:
+    """(3D length, ground-plane length) in metres of the polyline through (N, 3) positions.
 
-    Path length is measured on valid poses only, ignoring altitude (haversine on GPS where the
-    trajectory has it, the parser's ground plane otherwise).
+    The ground-plane length uses only the two ``ground_axes``; steps touching a NaN position count 0.
+    """
+    if len(positions_xyz_m) < 2:
+        return 0.0, 0.0
+    step = np.diff(np.asarray(positions_xyz_m, np.float64), axis=0)
+    length_3d = np.nan_to_num(np.linalg.norm(step, axis=1), nan=0.0).sum()
+    length_ground = np.nan_to_num(np.linalg.norm(step[:, list(ground_axes)], axis=1), nan=0.0).sum()
+    return float(length_3d), float(length_ground)
+
+
+def summarize(trajectory: Trajectory, parser: type[Parser], conf: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """JSON-able facts about ``trajectory``: pose count, time span, path lengths, bounding box, ...
+
+    Path lengths are measured on the valid poses' positions: ``path_length_3d_m`` in 3D (what evo
+    reports) and ``path_length_ground_m`` in the ground plane of the frame's up axis (the parser's
+    declaration, or the conf's ``up_axis`` for formats whose frame is unknown), named in
+    ``ground_plane``. ``path_length_m`` is the ground-plane length under its older name. Positions
+    rather than GPS are measured: parsers put GPS into metric frames (ENU or UTM), which keeps
+    the file's precision where latitude/longitude are printed with few decimals.
     """
     t = trajectory
     ok = t.valid
     positions = t.positions_xyz_m[ok]
-    gps = t.gps_lla[ok] if t.gps_lla is not None else None
-    length = path_length_m(positions, gps, parser.ground_axes) if len(positions) > 1 else 0.0
+    length_3d, length_ground = path_lengths_m(positions, parser.ground_axes_of(conf))
     times = t.timestamps_s
     return {
         "parser": parser.name,
@@ -33,7 +49,10 @@ def summarize(trajectory: Trajectory, parser: type[Parser]) -> dict[str, Any]:
         "time_start_s": float(times[0]) if len(t) else None,
         "time_end_s": float(times[-1]) if len(t) else None,
         "duration_s": float(times[-1] - times[0]) if len(t) else 0.0,
-        "path_length_m": length,
+        "path_length_3d_m": length_3d,
+        "path_length_ground_m": length_ground,
+        "ground_plane": parser.ground_plane_of(conf),
+        "path_length_m": length_ground,
         "bbox_min_m": positions.min(axis=0).tolist() if len(positions) else None,
         "bbox_max_m": positions.max(axis=0).tolist() if len(positions) else None,
         "frame": t.meta.frame,

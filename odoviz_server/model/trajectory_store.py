@@ -39,10 +39,12 @@ import numpy as np
 from odoviz_server.errors import ConfError, NotFoundError, OdovizError, PathError
 from odoviz_server.io.atomic import atomic_file
 from odoviz_server.io.confined import UNCONFINED, ConfinedFiles
+from odoviz_server.model.limits import InputLimits, trajectory_nbytes
 from odoviz_server.model.parser_base import Parser, Progress, no_progress
 from odoviz_server.model.summary import summarize
 from odoviz_server.model.trajectory import PointCloud, Trajectory, TrajectoryMeta
 from odoviz_server.paths import relative_to_root
+from odoviz_server.settings import DEFAULT_MEMORY_TRAJECTORY_BYTES
 
 try:  # POSIX; elsewhere only the in-process lock protects a key
     import fcntl
@@ -61,7 +63,7 @@ class ParserLookup(Protocol):
     def detect(self, path: Path) -> type[Parser]: ...
 
 #: Bump when the layout of cache entries changes; older entries are then rebuilt.
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: summaries carry 3D and ground-plane path lengths
 META_ENTRY = "__meta__"
 _NPY_HEADER_MAX = 1 << 16  # numpy keeps .npy headers far below this
 #: Trajectory arrays stored under their own names; None-able ones are simply absent when None.
@@ -179,19 +181,26 @@ class TrajectoryStore:
             (``self.files``); None (the CLI): each load is confined to the named file's
             ``Parser.companion_folder``.
         memory_items: how many trajectories the in-memory LRU holds.
+        memory_bytes: how many bytes of arrays (:func:`trajectory_nbytes`) it holds at most; a
+            trajectory larger than this is not kept in memory (each use reads its disk entry).
+        input_limits: the largest file each parser is given (default: the Settings defaults).
 
     Attributes:
         files: the data root's opener (None without a data root): plugins open files through it.
     """
 
     def __init__(self, registry: ParserLookup, cache_dir: Path, *, data_root: Path | None = None,
-                 memory_items: int = 8) -> None:
+                 memory_items: int = 8, memory_bytes: int = DEFAULT_MEMORY_TRAJECTORY_BYTES,
+                 input_limits: InputLimits | None = None) -> None:
         self.registry = registry
         self.cache_dir = Path(cache_dir)
         self.cache_dir.mkdir(parents=True, exist_ok=True)
         self.data_root = data_root
         self.files = ConfinedFiles(data_root) if data_root is not None else None
         self.memory_items = memory_items
+        self.memory_bytes = memory_bytes
+        self.input_limits = InputLimits() if input_limits is None else input_limits
+        self._memory_held = 0  # bytes of the trajectories in self._memory (guarded by self._lock)
         self._lock = threading.Lock()  # guards the three dicts below
         self._key_locks: dict[str, threading.Lock] = {}
         self._memory: OrderedDict[str, LoadedTrajectory] = OrderedDict()
@@ -261,6 +270,11 @@ class TrajectoryStore:
         return self.cache_dir / f"{key}.npz"
 
     # -- memory --------------------------------------------------------------------------------
+    def memory_usage(self) -> tuple[int, int]:
+        """(trajectories, bytes of their arrays) the in-memory LRU holds now."""
+        with self._lock:
+            return len(self._memory), self._memory_held
+
     def _from_memory(self, key: str) -> LoadedTrajectory | None:
         with self._lock:
             loaded = self._memory.get(key)
@@ -271,10 +285,16 @@ class TrajectoryStore:
 
     def _remember(self, loaded: LoadedTrajectory) -> None:
         with self._lock:
-            self._memory[loaded.id] = loaded
-            self._memory.move_to_end(loaded.id)
-            while len(self._memory) > self.memory_items:
-                self._memory.popitem(last=False)
+            size = trajectory_nbytes(loaded.trajectory)
+            old = self._memory.pop(loaded.id, None)
+            if old is not None:
+                self._memory_held -= trajectory_nbytes(old.trajectory)
+            if size <= self.memory_bytes:
+                self._memory[loaded.id] = loaded
+                self._memory_held += size
+            while self._memory and (len(self._memory) > self.memory_items or self._memory_held > self.memory_bytes):
+                _, dropped = self._memory.popitem(last=False)
+                self._memory_held -= trajectory_nbytes(dropped.trajectory)
             self._known[loaded.id] = _Record(loaded.path, loaded.parser.name, loaded.conf, loaded.summary)
 
     @contextmanager
@@ -294,11 +314,12 @@ class TrajectoryStore:
     # -- parse -----------------------------------------------------------------------------------
     def _parse(self, key: str, path: Path, parser_cls: type[Parser], conf: dict[str, Any],
                progress: Progress, files: ConfinedFiles) -> LoadedTrajectory:
+        self.input_limits.check(path, parser_cls, conf, files)  # before the parser reads anything
         trajectory = bind_parser(parser_cls, files).load(path, conf, progress)
         if not isinstance(trajectory, Trajectory):
             raise OdovizError(f"parser {parser_cls.name!r} returned {type(trajectory).__name__}, not a Trajectory")
         # Through JSON once, so a fresh summary is exactly what a cached one reads back (lists, not tuples).
-        summary = json.loads(json.dumps(summarize(trajectory, parser_cls), default=_plain))
+        summary = json.loads(json.dumps(summarize(trajectory, parser_cls, conf), default=_plain))
         try:
             write_entry(self.entry_path(key), key, trajectory, summary)
         except OSError as e:  # a full or read-only disk must not stop the server from answering

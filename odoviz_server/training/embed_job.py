@@ -1,5 +1,5 @@
-"""The ``embed`` job: a trained descriptor model over a trajectory's sampled images → a descriptor
-file keyed by image (docs/training.md "Embedding").
+"""The ``embed`` job: a trained descriptor model (or a trained VAE's encoder, ``embedders.py``) over a
+trajectory's sampled images → a descriptor file keyed by image (docs/training.md "Embedding").
 
 The file, ``descriptors.npz``, is the descriptor form the review (``review/descriptors.py``) and the
 ``htmap`` job's ``precomputed`` descriptor read: ``descriptors`` (N, D) float32 (unit length),
@@ -12,8 +12,9 @@ sampled as the viewer and the ``htmap`` job sample it (the parser's defaults unl
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -21,60 +22,63 @@ import numpy as np
 
 from odoviz_server.curation import pipelines as curation
 from odoviz_server.curation.exports import Traversal, export_path, write_export
-from odoviz_server.errors import ConfError, NotFoundError
+from odoviz_server.errors import ConfError
 from odoviz_server.io.atomic import atomic_file
-from odoviz_server.model.pose_images import PoseImageRef, load_image, pose_image_ref
+from odoviz_server.jobs.job_refs import first_result_file
+from odoviz_server.model.pose_images import PoseImageRef, pose_image_ref
 from odoviz_server.model.thresholds import threshold_to_json
 from odoviz_server.paths import relative_to_root
-from odoviz_server.training import checkpoints as ck
-from odoviz_server.training.augment import resize
+from odoviz_server.training.embedders import MODEL_FILES
 from odoviz_server.training.params import EmbedParams
 from odoviz_server.training.torch_support import describe_device, pick_device, require_torch, set_threads
 
+#: ``map(fn, items, chunk_size, cancelled) -> fn(chunk) per chunk, in order`` (a job's ``env.map_chunks``).
+ChunkMap = Callable[..., Iterator[Any]]
 OUTPUT = "descriptors.npz"
 SAMPLED = "sampled_poses.json"
 Progress = Callable[[float, str], None]
 
 
 def model_file(params: EmbedParams, model: Path | None, state_dir: Path) -> Path:
-    """The model to use: the ``model`` input, or the ``model.pt`` of job ``model_job``'s result.
+    """The model to use: the ``model`` input, or the ``model.pt`` (``vae.pt``) of the result of job
+    ``model_job``, a succeeded ``train_descriptor`` (``train_vae``) job.
 
     Raises:
-        ConfError: neither or both given, or ``model_job`` is not a job id.
-        NotFoundError: that job has no ``result/model.pt`` (not a succeeded train_descriptor job).
+        ConfError: neither or both given (:meth:`EmbedKind.parse_params` refuses that at submission),
+            or ``model_job`` is not a job id.
+        NotFoundError: that job's result has neither file (deleted since the submission).
     """
-    if (model is None) == (params.model_job is None):
-        raise ConfError("embed: give exactly one of the input 'model' (a model.pt file) and the parameter "
-                        "'model_job' (a train_descriptor job id)")
+    check_model_source(params, model is not None)
     if model is not None:
         return Path(model)
-    job = params.model_job or ""
-    if not ck.JOB_ID.match(job):
-        raise ConfError(f"embed: model_job {job!r} is not a job id (32 hex digits)")
-    path = Path(state_dir) / "jobs" / job / "result" / "model.pt"
-    if not path.is_file():
-        raise NotFoundError(f"embed: job {job} has no result/model.pt (is it a succeeded train_descriptor job?)")
-    return path
+    return first_result_file(state_dir, params.model_job or "", tuple(MODEL_FILES.values()))
+
+
+def check_model_source(params: EmbedParams, has_model_input: bool) -> None:
+    """ConfError unless exactly one of the input ``model`` and the parameter ``model_job`` is given."""
+    if has_model_input == (params.model_job is not None):
+        raise ConfError("embed: give exactly one of the input 'model' (a model.pt or vae.pt file) and the "
+                        "parameter 'model_job' (a train_descriptor or train_vae job id)")
 
 
 def run_embed(params: EmbedParams, trajectory: Path, model: Path | None, workdir: Path, data_root: Path,
               state_dir: Path, registry: Any, *, progress: Progress, log: Callable[[str], None],
-              cancelled: Callable[[], bool] = lambda: False) -> dict[str, Any]:
+              cancelled: Callable[[], bool] = lambda: False, map_chunks: ChunkMap | None = None) -> dict[str, Any]:
     """Describe the trajectory's sampled images; write ``descriptors.npz`` and ``sampled_poses.json``.
 
     Returns:
         the summary: file, count, dim, trajectory, parser, camera, sampling, device, and the time per
         image split into ``decode_resize_s`` and ``model_s``.
     """
-    torch = require_torch("job kind 'embed'")
+    require_torch("job kind 'embed'")
     from odoviz_server.model.trajectory_store import TrajectoryStore
     from odoviz_server.training.cancelled import TrainingCancelled
-    from odoviz_server.training.model import load_model
+    from odoviz_server.training.embedders import load_embedder
 
     device = pick_device(params.device)
     set_threads(params.threads)
     path = model_file(params, model, state_dir)
-    net, size, info = load_model(path, device)
+    embedder = load_embedder(path, device)
     progress(0.0, "loading the trajectory")
     store = TrajectoryStore(registry, state_dir / "cache", data_root=data_root)
     loaded = store.open(trajectory, params.parser, params.conf, lambda f, m: progress(0.05 * f, m))
@@ -92,25 +96,18 @@ def run_embed(params: EmbedParams, trajectory: Path, model: Path | None, workdir
                         f"every embedded pose needs its image")
     if not refs:
         raise ConfError("embed: no poses to embed")
+    _remember(str(path), device, embedder)  # the batches run in this process reuse it
     out, decode_s, model_s = [], 0.0, 0.0
-    with ThreadPoolExecutor(max(params.workers, 1)) as pool:
-        def decode(ref: PoseImageRef) -> tuple[np.ndarray, float]:
-            start = time.perf_counter()
-            image = resize(load_image(ref.path, ref.bayer), size)  # type: ignore[arg-type]
-            return image, time.perf_counter() - start
-
-        for lo in range(0, len(refs), params.batch_size):
-            if cancelled():
-                raise TrainingCancelled(f"embed cancelled after {lo} of {len(refs)} images")
-            decoded = list(pool.map(decode, refs[lo:lo + params.batch_size]))
-            decode_s += sum(t for _, t in decoded)
-            start = time.perf_counter()
-            x = np.stack([im for im, _ in decoded]).transpose(0, 3, 1, 2).astype(np.float32) / 255.0
-            with torch.inference_mode():
-                out.append(net(torch.from_numpy(x).to(device)).float().cpu().numpy())
-            model_s += time.perf_counter() - start
-            progress(0.05 + 0.95 * min(lo + params.batch_size, len(refs)) / len(refs),
-                     f"embedded {min(lo + params.batch_size, len(refs))} of {len(refs)} images")
+    # One batch per chunk: in this process one after the other, or as tasks across a Ray cluster
+    # (map_chunks, docs/cluster.md); the batches are the same either way, so are the descriptors.
+    batches = (map_chunks or _one_by_one)(partial(embed_batch, str(path), params), refs, params.batch_size, cancelled)
+    for y, batch_decode_s, batch_model_s in batches:
+        out.append(y)
+        decode_s, model_s = decode_s + batch_decode_s, model_s + batch_model_s
+        done = sum(len(o) for o in out)
+        progress(0.05 + 0.95 * done / len(refs), f"embedded {done} of {len(refs)} images")
+    if sum(len(o) for o in out) < len(refs):
+        raise TrainingCancelled(f"embed cancelled after {sum(len(o) for o in out)} of {len(refs)} images")
     descriptors = np.concatenate(out).astype(np.float32)
     paths = np.array([export_path(r.path, data_root) for r in refs])
     with atomic_file(workdir / OUTPUT) as f:
@@ -126,5 +123,58 @@ def run_embed(params: EmbedParams, trajectory: Path, model: Path | None, workdir
             "every_deg": None if every_deg is None else threshold_to_json(every_deg),
             "sampled_poses": None if params.all_poses else SAMPLED, "model": relative_to_root(state_dir, path)
             if Path(path).is_relative_to(state_dir) else relative_to_root(data_root, path),
-            "model_info": info, "device": describe_device(device),
+            "model_source": embedder.source, "model_info": embedder.info, "device": describe_device(device),
             "decode_resize_s_per_image": decode_s / n, "model_s_per_image": model_s / n}
+
+
+#: (model path, size, mtime, device) -> the embedder loaded in this process (one at a time).
+_EMBEDDERS: dict[tuple[str, int, int, str], Any] = {}
+
+
+def _key(model_path: str, device: Any) -> tuple[str, int, int, str]:
+    stat = Path(model_path).stat()
+    return model_path, stat.st_size, stat.st_mtime_ns, str(device)
+
+
+def _remember(model_path: str, device: Any, embedder: Any) -> None:
+    _EMBEDDERS.clear()
+    _EMBEDDERS[_key(model_path, device)] = embedder
+
+
+def embed_batch(model_path: str, params: EmbedParams, refs: list[PoseImageRef]) -> tuple[np.ndarray, float, float]:
+    """One batch: ((B, D) float32 descriptors, decode+resize seconds summed over images, model seconds).
+
+    Runs wherever ``map_chunks`` sends it (a Ray task on another node too): the model is loaded once
+    per process, with the job's device and thread settings.
+    """
+    from odoviz_server.training.embedders import load_embedder
+
+    torch = require_torch("job kind 'embed'")
+    device = pick_device(params.device)
+    key = _key(model_path, device)
+    embedder = _EMBEDDERS.get(key)
+    if embedder is None:
+        set_threads(params.threads)
+        embedder = load_embedder(Path(model_path), device)
+        _remember(model_path, device, embedder)
+
+    def decode(ref: PoseImageRef) -> tuple[np.ndarray, float]:
+        start = time.perf_counter()
+        image = embedder.decode(ref)
+        return image, time.perf_counter() - start
+
+    with ThreadPoolExecutor(max(params.workers, 1)) as pool:
+        decoded = list(pool.map(decode, refs))
+    start = time.perf_counter()
+    x = np.stack([im for im, _ in decoded]).transpose(0, 3, 1, 2).astype(np.float32) / 255.0
+    with torch.inference_mode():
+        y = embedder.net(torch.from_numpy(x).to(device)).float().cpu().numpy()
+    return y, sum(t for _, t in decoded), time.perf_counter() - start
+
+
+def _one_by_one(fn: Callable[[list[Any]], Any], items: Sequence[Any], chunk_size: int,
+                cancelled: Callable[[], bool] | None = None) -> Iterator[Any]:
+    for lo in range(0, len(items), chunk_size):
+        if cancelled is not None and cancelled():
+            return
+        yield fn(list(items[lo:lo + chunk_size]))

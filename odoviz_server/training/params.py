@@ -84,7 +84,8 @@ class EmbedParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    model_job: str | None = Field(default=None, description="id of a succeeded train_descriptor job")
+    model_job: str | None = Field(default=None, description="id of a succeeded train_descriptor job (its "
+                                  "model.pt) or train_vae job (its VAE's encoder, μ scaled to unit length)")
     parser: str | None = Field(default=None, description="parser name (default: detect)")
     conf: dict[str, Any] | None = Field(default=None, description="parser conf")
     camera: str | None = Field(default=None, description="whose images (default: the trajectory's first)")

@@ -1,7 +1,7 @@
 """Folder "Curation" (a ``ViewerPanel``): match the active trajectory's sampled poses in another loaded
 traversal (Eq. 3.1) with the parameters of its "Match settings" sub-folder, show the matched poses
 and match lines, and download the curation exports (sampled poses, correspondences, location
-classes). The panel owns the last match (``result``) and its two scene nodes, which follow time on
+classes) in the format chosen in "Export format" (JSON, TUM, KITTI, CSV; text_exports.py). The panel owns the last match (``result``) and its two scene nodes, which follow time on
 z and offsets and go when one of the matched trajectories is removed.
 
 The maths are the pipelines of ``odoviz_server/curation/pipelines.py`` (as the API and CLI use them); this
@@ -11,12 +11,13 @@ module only turns their results into scene nodes and files for the browser.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from odoviz_server.curation import pipelines as curation
-from odoviz_server.curation.exports import Traversal, dumps
+from odoviz_server.curation.exports import Traversal
+from odoviz_server.curation.text_exports import FORMATS, KIND_FORMATS, export_files
 from odoviz_server.curation.matching import Matches, MatchParams
 from odoviz_server.errors import OdovizError
 from odoviz_server.viewer.extensions import PanelContext
@@ -84,6 +85,9 @@ class CurationPanel:
                                  for name, (label, hint) in SETTINGS.items()}
             self.button = gui.add_button("Match")
             self.status = gui.add_markdown("Matched: —")
+            self.format = gui.add_dropdown("Export format", options=FORMATS, initial_value="json",
+                                           hint="json: the record with provenance; tum, kitti (+ times file): "
+                                                "poses evo reads; csv: a table (docs/exports.md)")
             self.samples = gui.add_button("Download samples")
             self.pairs = gui.add_button("Download correspondences")
             self.classes = gui.add_button("Download location classes")
@@ -154,15 +158,14 @@ class CurationPanel:
                                                    colors=MATCHED_RGB, point_size=size, precision="float32")
 
     def export_samples(self) -> bytes | None:
-        """Send the active trajectory's sampled poses as a JSON download."""
+        """Send the active trajectory's sampled poses as a download in the chosen format."""
         layers = self.layers()
         if not layers:
             return None
         layer = layers[0]
         sampled = curation.Sampled(layer.sampled, layer.every_m, layer.every_deg)
-        data = dumps(curation.sampled_export(_traversal(layer), sampled, self.data_root))
-        self.download(f"sampled_poses_{layer.loaded.id}.json", data)
-        return data
+        record = curation.sampled_export(_traversal(layer), sampled, self.data_root)
+        return self._send(record, [_traversal(layer)], f"sampled_poses_{layer.loaded.id}")
 
     def export_correspondences(self) -> bytes | None:
         """Send the last match as a correspondences JSON download (matching first if needed)."""
@@ -174,9 +177,8 @@ class CurationPanel:
         sampling = {"every_m": reference.every_m, "every_deg": reference.every_deg}
         record = curation.correspondences_export(_traversal(reference), [_traversal(target)], [found], sampling,
                                                  params, None, self.data_root)
-        data = dumps(record)
-        self.download(f"correspondences_{reference.loaded.id}.json", data)
-        return data
+        return self._send(record, [_traversal(reference), _traversal(target)],
+                          f"correspondences_{reference.loaded.id}")
 
     def export_location_classes(self) -> bytes | None:
         """Send the location classes (docs/methods.md §4, default d_loc, θ_loc, g₊, g₋) of the active
@@ -186,16 +188,26 @@ class CurationPanel:
             self.status.content = "Location classes: load a second traversal and choose it in *Match against*."
             return None
         reference, target = pair
+        if self.format.value not in KIND_FORMATS["location_classes"]:
+            self.status.content = f"Location classes: not in {self.format.value}; choose json or csv."
+            return None
         try:
             result = curation.locations(_traversal(reference), [_traversal(target)], base=self.data_root)
         except OdovizError as e:
             self.status.content = f"Location classes: none — {e.message}"
             return None
-        data = dumps(result.record)
-        self.download(f"location_classes_{reference.loaded.id}.json", data)
+        data = self._send(result.record, [], f"location_classes_{reference.loaded.id}")
         self.status.content = (f"Location classes: {result.classes.n_locations} locations in "
                                f"{len(result.classes)} classes")
         return data
+
+    def _send(self, record: dict[str, Any], traversals: list[Traversal], stem: str) -> bytes:
+        """Send every file of ``record`` in the chosen format (KITTI: poses, then times; correspondences
+        in TUM/KITTI: the reference side, then the target side); the first file's bytes."""
+        files = export_files(record, traversals, str(self.format.value))
+        for f in files:
+            self.download(f.name(stem), f.data)
+        return files[0].data
 
     # -- ViewerPanel -----------------------------------------------------------------------------
     def layers_changed(self) -> None:

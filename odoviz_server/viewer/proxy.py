@@ -7,6 +7,11 @@
   subprotocol the client offers is forwarded on connect and the one viser picks is answered on
   accept; without it viser closes with 1002 "Version mismatch". Close codes travel both ways.
 
+Access: the app's auth middleware (``api/auth_routes.py``) runs before these routes, so in password
+mode ``/viewer/`` and its websocket need a logged-in user (an anonymous websocket is closed before
+accept); upstream, the proxy proves itself to viser with the hub's key (``hub.upstream_headers()``),
+which viser's port demands of every connection (docs/auth.md).
+
 uvicorn must accept large messages (``ws_max_size``; the CLI passes 64 MiB) for renders and uploads.
 """
 
@@ -18,6 +23,7 @@ import gzip
 import importlib.util
 from functools import cache
 from pathlib import Path
+from urllib.parse import quote, unquote
 
 import websockets
 from fastapi import FastAPI, Request, WebSocket
@@ -26,10 +32,13 @@ from fastapi.responses import RedirectResponse, Response
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 from websockets.asyncio.client import ClientConnection
 
-from odoviz_server.viewer.hub import ViewerHub
+from odoviz_server.viewer.deep_link import parse_link
+from odoviz_server.viewer.hub import LINK_HEADER, ViewerHub
 
 #: Largest frame relayed either way (viser itself accepts 50 MiB from clients).
 MAX_FRAME_BYTES = 64 * 2**20
+#: Carries a deep link from the ``/viewer/`` page to its websocket (viewer_page).
+LINK_COOKIE = "odoviz_view"
 
 
 @cache
@@ -46,32 +55,44 @@ def add_viewer_routes(app: FastAPI, hub: ViewerHub) -> None:
     """Add ``GET /viewer``, ``GET /viewer/`` and ``WS /viewer`` to ``app``, served by ``hub``."""
 
     @app.get("/viewer", include_in_schema=False)
-    def viewer_redirect() -> RedirectResponse:
-        return RedirectResponse("/viewer/")
+    def viewer_redirect(request: Request) -> RedirectResponse:
+        query = request.url.query  # a deep link survives the redirect
+        return RedirectResponse("/viewer/" + (f"?{query}" if query else ""))
 
     @app.get("/viewer/", include_in_schema=False)
     async def viewer_page(request: Request) -> Response:
-        """The viser client; starts viser so the websocket that follows finds it ready."""
+        """The viser client; starts viser so the websocket that follows finds it ready. A deep link
+        (``?load=…``, deep_link.py) is kept in a cookie for that websocket: viser's client drops
+        the page's query from its websocket URL."""
+        link = parse_link(request.url.query)  # a malformed link is a 422, not a silently empty tab
         await run_in_threadpool(hub.port)
         plain, zipped = client_index()
         if "gzip" in request.headers.get("accept-encoding", ""):
-            return Response(zipped, media_type="text/html; charset=utf-8",
-                            headers={"Content-Encoding": "gzip", "Vary": "Accept-Encoding"})
-        return Response(plain, media_type="text/html; charset=utf-8", headers={"Vary": "Accept-Encoding"})
+            response = Response(zipped, media_type="text/html; charset=utf-8",
+                                headers={"Content-Encoding": "gzip", "Vary": "Accept-Encoding"})
+        else:
+            response = Response(plain, media_type="text/html; charset=utf-8", headers={"Vary": "Accept-Encoding"})
+        if link.empty:
+            response.delete_cookie(LINK_COOKIE, path="/viewer")
+        else:  # a minute is plenty for the websocket that follows; a later reconnect opens the link again
+            response.set_cookie(LINK_COOKIE, quote(link.query()), max_age=60, path="/viewer", httponly=True,
+                                samesite="strict")
+        return response
 
     @app.websocket("/viewer")
     async def viewer_socket(ws: WebSocket) -> None:
         port = await run_in_threadpool(hub.port)
-        await relay(ws, f"ws://127.0.0.1:{port}")
+        link = unquote(ws.cookies.get(LINK_COOKIE, ""))
+        await relay(ws, f"ws://127.0.0.1:{port}", {**hub.upstream_headers(), **({LINK_HEADER: link} if link else {})})
 
 
-async def relay(ws: WebSocket, upstream_url: str) -> None:
-    """Connect to ``upstream_url`` with the subprotocols ``ws`` offered, accept ``ws`` with the one
-    chosen, then copy frames both ways until either side closes."""
+async def relay(ws: WebSocket, upstream_url: str, headers: dict[str, str] | None = None) -> None:
+    """Connect to ``upstream_url`` with the subprotocols ``ws`` offered (and ``headers``: viser's
+    key), accept ``ws`` with the one chosen, then copy frames both ways until either side closes."""
     offered = [websockets.Subprotocol(p) for p in ws.scope.get("subprotocols", [])]
     try:
         upstream = await websockets.connect(upstream_url, subprotocols=offered or None, max_size=MAX_FRAME_BYTES,
-                                            compression=None, open_timeout=10)
+                                            compression=None, open_timeout=10, additional_headers=headers)
     except (OSError, websockets.InvalidHandshake, TimeoutError):
         await ws.close(code=1011, reason="viewer unavailable")
         return

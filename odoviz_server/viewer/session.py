@@ -28,6 +28,7 @@ from odoviz_server.viewer import view_state
 from odoviz_server.viewer.animate_panel import AnimatePanel
 from odoviz_server.viewer.curation_panel import CurationPanel
 from odoviz_server.viewer.data_panel import DataPanel
+from odoviz_server.viewer.deep_link import DeepLink, open_link
 from odoviz_server.viewer.extensions import PanelContext, ViewerPanel, start_panels, tell
 from odoviz_server.viewer.geometry import ViewOffsets
 from odoviz_server.viewer.layers import TrajectoryLayer, View, sizes_for, warm_up
@@ -269,6 +270,15 @@ class Session:
         with self.lock:
             self.step_over = step_over if step_over in STEP_OVER else STEP_OVER[0]
             self._tell("selection_changed")
+
+    def open_link(self, link: DeepLink) -> list[str]:
+        """Open a deep link (or the demo's first view): its time on z, its files, then frame them
+        all obliquely (the first load framed only the first). Returns the files that did not load."""
+        failed = open_link(self, link)
+        with self.lock:
+            if not self.closed and len(self.layers) > 1:
+                self.scene_panel.preset_view("oblique")
+        return failed
 
     # -- save, restore, close ------------------------------------------------------------------------
     def state(self) -> ViewerState:

@@ -11,7 +11,8 @@ uses them); errors go to the folder's markdown, never into viser.
 *Source* picks where the result comes from: the *Results folder* of the data root, or a finished
 ``htmap`` job of this server (its result folder); a job's result is shown on the trajectory it was
 computed for, loaded and sampled as the job sampled it when needed. Where the server offers the
-``htmap`` job kind, the *Run HTMap* sub-folder (``run_folder.py``) starts such jobs.
+``htmap`` job kind, the *Run HTMap* sub-folder (``run_folder.py``) starts such jobs, with PHOG, a
+descriptor file, or the descriptors of a finished ``embed`` job (the training plugin's).
 """
 
 from __future__ import annotations
@@ -93,7 +94,10 @@ class HTMapPanel:
 
     # -- actions ---------------------------------------------------------------------------------
     def refresh_jobs(self, chosen: str | None = None) -> None:
-        """Offer the server's finished ``htmap`` jobs in *Source* (``chosen``: a job id to pick)."""
+        """Offer the server's finished ``htmap`` jobs in *Source* (``chosen``: a job id to pick), and
+        its finished ``embed`` jobs in *Run HTMap*'s *Embed job* (descriptors to map with)."""
+        if self.run is not None:
+            self.run.refresh_embed_jobs()
         jobs = self.context.jobs
         records = [] if jobs is None else jobs.list(status=("succeeded",), kind="htmap", limit=50)
         self._jobs = {job_label(r): r for r in records}

@@ -2,7 +2,8 @@
 images, run by the job runner in a worker process.
 
 Inputs (data-root paths): the trajectory, optionally a descriptor file (``.npy``/``.npz`` keyed by
-image, for ``descriptor="precomputed"``) and a ground truth (``loops_*.csv`` / ``groundtruth_*.mat``
+image, for ``descriptor="precomputed"``; or, instead, the parameter ``descriptors_job``: a succeeded
+``embed`` job whose ``descriptors.npz`` to use) and a ground truth (``loops_*.csv`` / ``groundtruth_*.mat``
 over the sampled images). The trajectory is sampled as the viewer samples it (the parser's defaults
 unless ``every_m``/``every_deg`` are given), because HTMap's image i is sampled pose i and the
 overlay puts the result back on those poses. The result folder holds HTMap's files for every
@@ -18,13 +19,16 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from odoviz_server.errors import ConfError
-from odoviz_server.jobs.kinds import InputSpec, JobKind, Reporter
+from odoviz_server.jobs.job_refs import JobRef, job_result_file
+from odoviz_server.jobs.kinds import InputSpec, JobKind, Reporter, Resources
 from odoviz_server.model.thresholds import threshold_text, threshold_to_json
 
 #: Share of the progress bar for loading and sampling the trajectory; the pipeline has the rest.
 LOADING = 0.02
 #: The sampled poses the images belong to, as the sampled-poses export (docs/exports.md).
 SAMPLED = "sampled_poses.json"
+#: The job kinds whose result ``descriptors_job`` may name, with the descriptor file read from it.
+DESCRIPTOR_JOBS = {"embed": "descriptors.npz"}
 
 
 class HTMapJobParams(BaseModel):
@@ -37,6 +41,9 @@ class HTMapJobParams(BaseModel):
     every_deg: float | None = Field(default=None, gt=0, description="sampling τ_θ, degrees ('inf': distance only)")
     camera: str | None = Field(default=None, description="whose images are mapped (default: the trajectory's)")
     descriptor: Literal["phog", "precomputed"] = Field(default="phog", description="global descriptor")
+    descriptors_job: str | None = Field(
+        default=None, description="id of a succeeded embed job whose descriptors.npz to use (descriptor "
+                                  "'precomputed'), instead of the input 'descriptors'")
     verification: bool = Field(default=True, description="geometric verification with FAST+ORB and RANSAC")
     preset: Literal["launch", "code"] = Field(default="launch", description="HTMap defaults to start from")
     htmap: dict[str, Any] = Field(default_factory=dict, description="HTMapParams overrides")
@@ -61,14 +68,28 @@ class HTMapKind(JobKind):
         InputSpec("ground_truth", "loops_*.csv or groundtruth_*.mat over the sampled images", required=False,
                   type="file"),
     )
+    job_refs = (JobRef("descriptors_job", DESCRIPTOR_JOBS),)
+    #: One CPU for the mapping (sequential); on a Ray cluster the describe step spreads over its
+    #: nodes (env.map_chunks). Rerunning from an empty work folder gives the same files: retried
+    #: once when its node is lost (docs/cluster.md).
+    resources = Resources(cpus=1)
+    idempotent = True
 
     def parse_params(self, raw: Any) -> HTMapJobParams:
         """Also checks the HTMap overrides now, so a bad one fails the submission, not the job."""
         params: HTMapJobParams = super().parse_params(raw)
+        if params.descriptors_job is not None and params.descriptor != "precomputed":
+            raise ConfError("job kind 'htmap': params.descriptors_job needs descriptor 'precomputed'")
         try:
-            mapping_params(params)
+            base = mapping_params(params)
         except ConfError as e:
             raise ConfError(f"job kind 'htmap': params.htmap: {e.message}") from None
+        from odoviz_server.htmap.pipeline import sweep_runs
+
+        try:  # the sweep too (e.g. t_loop with verification on): refused at submission, not in the worker
+            sweep_runs(base, job_sweep(params), params.sweep_param)
+        except ConfError as e:
+            raise ConfError(f"job kind 'htmap': params.{e.message}") from None
         return params
 
     def run(self, params: HTMapJobParams, inputs: dict[str, Path], workdir: Path,
@@ -77,30 +98,54 @@ class HTMapKind(JobKind):
         from odoviz_server.htmap.pipeline import run_htmap
         from odoviz_server.jobs.kinds import JobCancelled
 
-        if params.descriptor == "precomputed" and "descriptors" not in inputs:
-            raise ConfError("htmap: descriptor 'precomputed' needs the input 'descriptors'")
+        descriptors = precomputed_file(params, inputs, reporter.env.state_dir)
         reporter.progress(0.0, "loading the trajectory")
         frames = sampled_frames(params, inputs["trajectory"], reporter, workdir / SAMPLED)
         deg = threshold_text(frames["every_deg"])
         reporter.log(f"{frames['trajectory']}: {len(frames['images'])} sampled images "
                      f"(every {frames['every_m']:g} m / {deg}°)")
         descriptor: dict[str, Any] = {"name": params.descriptor}
-        if params.descriptor == "precomputed":
-            descriptor["path"] = str(inputs["descriptors"])
-        sweep = None if params.sweep is None else \
-            [int(v) if params.sweep_param == "t_inliers" else v for v in params.sweep]
+        if descriptors is not None:
+            descriptor["path"] = str(descriptors)
+        sweep = job_sweep(params)
         try:
             summary = run_htmap(frames["images"], names=frames["names"], bayer=frames["bayer"],
                                 descriptor=descriptor, params=mapping_params(params), sweep=sweep,
                                 sweep_param=params.sweep_param, verification=params.verification, workdir=workdir,
                                 ground_truth=inputs.get("ground_truth"), margin=params.margin, t_ci=params.t_ci,
                                 workers=params.workers, cancelled=reporter.cancelled, log=reporter.log,
+                                map_chunks=reporter.env.map_chunks if reporter.env.distributed else None,
                                 progress=lambda f, m: reporter.progress(LOADING + (1 - LOADING) * f, m))
         except MappingCancelled as e:
             raise JobCancelled(e.message) from None
         return {**summary, "trajectory": frames["trajectory"], "parser": frames["parser"],
                 "camera": frames["camera"], "every_m": frames["every_m"], "every_deg": frames["every_deg"],
-                "sampled_poses": SAMPLED}
+                "sampled_poses": SAMPLED, "descriptors_job": params.descriptors_job}
+
+
+def job_sweep(params: HTMapJobParams) -> list[float] | None:
+    """The sweep values as the pipeline takes them (t_inliers counts are integers)."""
+    if params.sweep is None:
+        return None
+    return [int(v) if params.sweep_param == "t_inliers" else v for v in params.sweep]
+
+
+def precomputed_file(params: HTMapJobParams, inputs: dict[str, Path], state_dir: Path) -> Path | None:
+    """The descriptor file of a ``precomputed`` job: the input ``descriptors``, or the ``descriptors.npz``
+    of embed job ``descriptors_job`` (confined to its result folder); None for other descriptors.
+
+    Raises:
+        ConfError: ``precomputed`` with neither or both. NotFoundError: that job's result has no file.
+    """
+    if params.descriptor != "precomputed":
+        return None
+    given = "descriptors" in inputs
+    if given == (params.descriptors_job is not None):
+        raise ConfError("htmap: descriptor 'precomputed' needs exactly one of the input 'descriptors' (a file) "
+                        "and the parameter 'descriptors_job' (an embed job id)")
+    if given:
+        return Path(inputs["descriptors"])
+    return job_result_file(state_dir, params.descriptors_job or "", DESCRIPTOR_JOBS["embed"])
 
 
 def mapping_params(params: HTMapJobParams) -> Any:

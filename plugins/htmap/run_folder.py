@@ -5,6 +5,10 @@ cancel it.
 The job runs in the app's job runner (a worker process), never in the viewer; a thread of this tab
 polls its record twice a second for the bar and, when it has finished, calls ``on_done(record)``
 (the HTMap folder then offers the result and shows it on the trajectory).
+
+*Descriptor* ``embed job`` maps with the descriptors of a finished ``embed`` job of this server
+(the training plugin's, e.g. from the viewer's Training folder): the job is named by id
+(``descriptors_job``) and sampled as the embed job sampled, so every image has its descriptor.
 """
 
 from __future__ import annotations
@@ -26,7 +30,9 @@ logger = logging.getLogger(__name__)
 KIND = "htmap"
 POLL_S = 0.5
 FINAL = ("succeeded", "failed", "cancelled", "interrupted")
-DESCRIPTORS = ("phog", "precomputed")
+EMBED = "embed job"
+DESCRIPTORS = ("phog", "precomputed", EMBED)
+NONE = "(none)"
 
 
 def offers_htmap(context: PanelContext) -> bool:
@@ -61,6 +67,8 @@ class HTMapRun:
                                                hint="PHOG of each image, or precomputed descriptors from a file")
             self.descriptor_file = gui.add_text("Descriptor file", initial_value="",
                                                 hint="data-root .npy/.npz keyed by image (precomputed only)")
+            self.embed_job = gui.add_dropdown("Embed job", (NONE,), initial_value=NONE,
+                                              hint="a finished embed job of the active trajectory (embed job only)")
             self.verification = gui.add_checkbox("Verification", initial_value=True,
                                                  hint="geometric verification (FAST + ORB, RANSAC)")
             self.t_inliers = gui.add_number("t_inliers", initial_value=45, min=0, step=1,
@@ -74,6 +82,8 @@ class HTMapRun:
             self.bar = gui.add_progress_bar(0.0, visible=False)
             self.status = gui.add_markdown("Runs HTMap as a server job on the active trajectory's sampled images.")
             self.cancel_button = gui.add_button("Cancel job", visible=False)
+        self._embed_jobs: dict[str, Any] = {}  # Embed job label -> finished embed job record
+        self.descriptor.on_update(lambda _: self._guarded(self.refresh_embed_jobs))
         self.run_button.on_click(lambda _: self._guarded(self.run))
         self.cancel_button.on_click(lambda _: self._guarded(self.cancel))
 
@@ -81,7 +91,8 @@ class HTMapRun:
         """(params, inputs) of a job on the active trajectory at its current sampling.
 
         Raises:
-            ConfError: nothing is loaded, or a precomputed descriptor without its file.
+            ConfError: nothing is loaded, a precomputed descriptor without its file, or an embed job
+                descriptor without a finished embed job of the active trajectory.
         """
         with self.context.lock:
             layers = self.context.layers()
@@ -97,7 +108,10 @@ class HTMapRun:
             "htmap": {"t_inliers": whole(self.t_inliers.value), "disc_recent": whole(self.disc_recent.value),
                       "t_nn": float(self.t_nn.value)}}
         inputs = {"trajectory": path}
-        if self.descriptor.value == "precomputed":
+        if self.descriptor.value == EMBED:
+            params.update(self._embed_params(path))
+            n_images = int(self._embed_jobs[str(self.embed_job.value)].summary.get("count", n_images))
+        elif self.descriptor.value == "precomputed":
             if not self.descriptor_file.value.strip():
                 raise ConfError("descriptor 'precomputed' needs a Descriptor file")
             inputs["descriptors"] = self.descriptor_file.value.strip()
@@ -105,6 +119,33 @@ class HTMapRun:
             inputs["ground_truth"] = self.ground_truth().strip()
         self.warning = too_short(n_images, whole(self.disc_recent.value))
         return params, inputs
+
+    def refresh_embed_jobs(self, chosen: str | None = None) -> None:
+        """Offer the server's succeeded ``embed`` jobs in *Embed job* (``chosen``: a job id to pick)."""
+        records = runner_of(self.context).list(status=("succeeded",), kind="embed", limit=50)
+        self._embed_jobs = {embed_label(r): r for r in records}
+        options = tuple(self._embed_jobs) or (NONE,)
+        self.embed_job.options = options
+        pick = next((label for label, r in self._embed_jobs.items() if r.id == chosen), None)
+        if pick is not None:
+            set_value(self.embed_job, pick)
+        elif self.embed_job.value not in options:
+            set_value(self.embed_job, options[0])
+
+    def _embed_params(self, path: str) -> dict[str, Any]:
+        """``descriptors_job`` and the embed job's sampling; ConfError when none is chosen or it
+        embedded another trajectory."""
+        record = self._embed_jobs.get(str(self.embed_job.value))
+        if record is None:
+            raise ConfError("descriptor 'embed job' needs a finished embed job (the Training folder makes one)")
+        summary = record.summary or {}
+        if summary.get("trajectory") != path:
+            raise ConfError(f"embed job {record.id[:8]} embedded {summary.get('trajectory')!r}, not the active "
+                            f"trajectory {path!r}")
+        if summary.get("every_m") is None:
+            raise ConfError(f"embed job {record.id[:8]} embedded every pose (all_poses); HTMap maps sampled poses")
+        return {"descriptor": "precomputed", "descriptors_job": record.id, "every_m": summary["every_m"],
+                "every_deg": summary.get("every_deg")}
 
     def run(self) -> str | None:
         """Submit the job and start following it; returns its id (None when refused, said why)."""
@@ -159,6 +200,13 @@ class HTMapRun:
         except Exception:
             logger.exception("Run HTMap failed")
             self.status.content = "Run HTMap: internal error (see the server log)."
+
+
+def embed_label(record: Any) -> str:
+    """How a finished embed job is offered in *Embed job*."""
+    summary = record.summary or {}
+    return (f"embed {record.id[:8]} · {summary.get('trajectory', '?')} · {summary.get('count', '?')} × "
+            f"{summary.get('dim', '?')}-d")
 
 
 def too_short(n_images: int, disc_recent: int) -> str:

@@ -5,8 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from odoviz_server.jobs.kinds import InputSpec, JobCancelled, JobKind, Reporter
+from odoviz_server.jobs.job_refs import JobRef
+from odoviz_server.jobs.kinds import InputSpec, JobCancelled, JobKind, Reporter, Resources
 from odoviz_server.training import TRAIN_EXTRA
+from odoviz_server.training.embedders import MODEL_FILES
 from odoviz_server.training.params import EmbedParams, TrainDescriptorParams
 
 #: Most traversals besides the reference a train_descriptor job takes (inputs other, other_2, ...).
@@ -34,6 +36,11 @@ class TrainDescriptorKind(JobKind):
         InputSpec("weights", "backbone weights (.pt/.pth state dict) to start from", required=False, type="file"),
     )
 
+    # Not idempotent: it checkpoints beside its work folder (resume), so a rerun is not from scratch.
+    def resources_for(self, params: TrainDescriptorParams) -> Resources:
+        """A GPU for ``device`` cuda, one when the cluster has any for auto (docs/cluster.md)."""
+        return Resources.for_device(str(params.device))
+
     def run(self, params: TrainDescriptorParams, inputs: dict[str, Path], workdir: Path,
             reporter: Reporter) -> dict[str, Any]:
         from odoviz_server.training.cancelled import TrainingCancelled
@@ -49,18 +56,26 @@ class TrainDescriptorKind(JobKind):
 
 
 class EmbedKind(JobKind):
-    """A trained descriptor model over a trajectory's (sampled) images -> a descriptor file."""
+    """A trained descriptor model (or a trained VAE's encoder) over a trajectory's (sampled) images ->
+    a descriptor file."""
 
     name = "embed"
-    description = ("descriptors of a trajectory's sampled images with a trained model; writes descriptors.npz "
-                   "(descriptors, paths, positions) for htmap 'precomputed' and the descriptor review")
+    description = ("descriptors of a trajectory's sampled images with a trained model (train_descriptor, or "
+                   "train_vae's encoder); writes descriptors.npz (descriptors, paths, positions) for htmap "
+                   "'precomputed' and the descriptor review")
     params_model = EmbedParams
     requires_extra = TRAIN_EXTRA
     inputs = (
         InputSpec("trajectory", "the trajectory file, relative to the data root", type="file"),
-        InputSpec("model", "a model file (model.pt of a train_descriptor result), instead of model_job",
-                  required=False, type="file"),
+        InputSpec("model", "a model file (model.pt of a train_descriptor result, or vae.pt of a train_vae "
+                  "result), instead of model_job", required=False, type="file"),
     )
+    job_refs = (JobRef("model_job", MODEL_FILES),)
+    idempotent = True  # a rerun from an empty work folder writes the same descriptors.npz
+
+    def resources_for(self, params: EmbedParams) -> Resources:
+        """A GPU for ``device`` cuda, one when the cluster has any for auto (docs/cluster.md)."""
+        return Resources.for_device(str(params.device))
 
     def run(self, params: EmbedParams, inputs: dict[str, Path], workdir: Path,
             reporter: Reporter) -> dict[str, Any]:
@@ -70,6 +85,7 @@ class EmbedKind(JobKind):
         try:
             return run_embed(params, inputs["trajectory"], inputs.get("model"), workdir, reporter.env.data_root,
                              reporter.env.state_dir, reporter.env.registry(), progress=reporter.progress,
-                             log=reporter.log, cancelled=reporter.cancelled)
+                             log=reporter.log, cancelled=reporter.cancelled,
+                             map_chunks=reporter.env.map_chunks if reporter.env.distributed else None)
         except TrainingCancelled as e:
             raise JobCancelled(e.message) from None
