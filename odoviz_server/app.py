@@ -16,6 +16,7 @@ from odoviz_server import __version__
 from odoviz_server.api import (
     curation_routes,
     file_routes,
+    found_routes,
     image_routes,
     job_routes,
     parser_routes,
@@ -71,8 +72,8 @@ def create_app(settings: Settings, registry: Registry | None = None) -> FastAPI:
     install_rate_limits(app, settings)
     install_auth(app, settings)  # request.state.user; refuses anonymous requests in password mode (docs/auth.md)
     install_host_origin_checks(app, settings)
-    for module in (file_routes, parser_routes, plugin_routes, trajectory_routes, curation_routes, image_routes,
-                   job_routes):
+    for module in (file_routes, found_routes, parser_routes, plugin_routes, trajectory_routes, curation_routes,
+                   image_routes, job_routes):
         app.include_router(module.router)
     plugin_routes.mount_plugin_routers(app, registry)
     plugin_routes.mount_plugin_static(app, registry)  # before /static: moved pages redirect

@@ -33,7 +33,8 @@ def test_parsers_lists_builtins(capsys):
 def test_info_prints_the_summary(tum_file, capsys):
     assert main(["info", str(tum_file)]) == 0
     out = capsys.readouterr().out
-    assert "poses" in out and "path_length_m" in out and "10.000" in out
+    assert "poses" in out and "path_length_ground_m" in out and "10.000" in out
+    assert "path_length_3d_m" in out and "ground_plane" in out and "x-y (up +z)" in out
     assert main(["info", str(tum_file), "--json"]) == 0
     summary = orjson.loads(capsys.readouterr().out)
     assert summary["poses"] == 3 and summary["parser"] == "tum"

@@ -15,6 +15,7 @@ import pytest
 from odoviz_server import demo
 from odoviz_server.demo import build, pool, render, robotcar, scenes
 from odoviz_server.errors import PathError
+from odoviz_server.io import pending
 from odoviz_server.model.geo import lla_to_enu, lla_to_utm
 from odoviz_server.model.rotations import euler_zyx_to_matrix
 from odoviz_server.registry import build_registry
@@ -140,6 +141,44 @@ def test_images_are_deterministic_and_bayer_gbrg(root: Path, tmp_path: Path) -> 
     assert (raw[0::2, 0::2] == rgb[0::2, 0::2, 1]).all() and (raw[0::2, 1::2] == rgb[0::2, 1::2, 2]).all()
     assert (raw[1::2, 0::2] == rgb[1::2, 0::2, 0]).all() and (raw[1::2, 1::2] == rgb[1::2, 1::2, 1]).all()
     assert (cv2.cvtColor(raw, cv2.COLOR_BayerGR2RGB)[2:-2, 2:-2].astype(int) - rgb[2:-2, 2:-2]).__abs__().mean() < 12
+
+
+def _all_files(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): _sha(p) for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_text_first_then_images_is_the_same_demo(root: Path, tmp_path: Path) -> None:
+    """``odoviz serve``'s path: text files installed first, images rendered later, any one on request;
+    the result is byte for byte the eager demo, marker included."""
+    dest = tmp_path / "demo"
+    images = demo.generate_text_first(dest, workers=2)
+    assert images is not None and build.read_marker(dest)["images"] is False
+    assert _text_files(dest) == _text_files(root)
+    assert not list(dest.rglob("*.png")) and images.total == build.read_marker(root)["contents"]["images_written"]
+    # Asked for before the background gets there: made at once, through io/pending.py, the same bytes.
+    early = dest / images.batches[-1].paths[7]
+    assert not pending.ensure(early)  # nobody registered yet: a plain missing file
+    pending.register(images)
+    try:
+        assert pending.ensure(early) and _sha(early) == _sha(root / images.batches[-1].paths[7])
+        assert not pending.ensure(dest / "kitti" / "nothing.png")  # not a demo image: still missing
+    finally:
+        pending.unregister(images)
+    made: list[tuple[int, int]] = []
+    images.run(lambda done, total: made.append((done, total)))
+    assert images.finished.is_set() and made[-1] == (images.total, images.total)
+    assert _all_files(dest) == _all_files(root)
+    assert demo.generate_text_first(dest) is None  # complete now
+
+
+def test_text_first_keeps_a_demo_without_its_images(tmp_path: Path) -> None:
+    """A demo left without images (a server stopped while rendering) is completed, not rebuilt."""
+    dest = demo.generate(tmp_path / "demo", images=False)
+    before = {p: p.stat().st_mtime_ns for p in dest.rglob("*") if p.is_file()}
+    images = demo.generate_text_first(dest)
+    assert images is not None and images.total > 20_000
+    assert {p: p.stat().st_mtime_ns for p in dest.rglob("*") if p.is_file()} == before
+    assert not [p for p in dest.parent.iterdir() if p.name != "demo"], "scratch folders left behind"
 
 
 def test_failure_leaves_no_partial_demo(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -158,7 +158,7 @@ def test_plain_http_redirects_to_https(proxied):
 
 def test_the_api_through_the_proxy_with_same_origin_and_without_origin(proxied):
     with httpx.Client(base_url=proxied.https, verify=proxied.tls) as c:
-        assert c.get("/api/files/").json()["entries"]
+        assert [e["name"] for e in c.get("/api/files/").json()] == ["kitti"]
         same = c.post("/api/trajectories", json={"path": KITTI}, headers={"origin": proxied.https})
         assert same.status_code == 200 and same.json()["poses"] == 5
         assert c.post("/api/trajectories", json={"path": KITTI}).status_code == 200  # a script: no Origin

@@ -29,7 +29,7 @@ from odoviz_server.curation.text_exports import (
     write_export_files,
 )
 from odoviz_server.errors import ConfError
-from odoviz_server.model.rotations import quat_multiply, wxyz_to_matrix
+from odoviz_server.model.rotations import wxyz_to_matrix
 from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.registry import build_registry
@@ -91,32 +91,37 @@ def test_tum_header_names_frame_origin_and_orientation(store: TrajectoryStore, s
     (tum,) = export_files(record, [trav], "tum")
     header = [ln for ln in tum.data.decode().splitlines() if ln.startswith("#")]
     assert f"# source: {DAY} (parser robotcar_ins {trav.parser.version})" in header
-    assert any(ln.startswith("# frame: positions: ENU metres") for ln in header)
+    assert f"# frame: {trav.trajectory.meta.frame}" in header
     lat, lon, alt = trav.trajectory.meta.origin_lla  # type: ignore[misc]
     assert f"# origin_lla: {lat} {lon} {alt}" in header
     assert f"# orientation: {ORIENTATION_NED_TO_ENU}" in header
     assert tum.media_type.startswith("text/plain") and tum.suffix == ".tum"
 
 
-def test_ned_orientations_become_enu_so_headings_survive(store: TrajectoryStore, shared_data: Path,
-                                                         tmp_path: Path) -> None:
-    """RobotCar's INS rotations are body-to-NED beside ENU positions: the export turns them into ENU,
-    which the TUM parser's headings (from the body x axis in an ENU-like world) confirm."""
-    for relative, how in ((DAY, ORIENTATION_NED_TO_ENU), (DAY_GPS, ORIENTATION_FROM_HEADING)):
-        trav = traversal(store, shared_data, relative)
-        indices, record = sampled(trav)
-        assert export_orientations(trav.trajectory)[1] == how
-        (out,) = write_export_files(tmp_path / f"{how[:4]}.tum", record, [trav], "tum")
-        back = TrajectoryStore(build_registry(use_entry_points=False), tmp_path / "c").open(out, "tum").trajectory
-        wrapped = (back.headings_deg - trav.trajectory.headings_deg[indices] + 180.0) % 360.0 - 180.0
-        assert np.abs(wrapped).max() < 1e-5, relative
-    # The NED -> ENU rotation maps (north, east, down) axes onto (y, x, -z).
+@pytest.mark.parametrize("relative, how", [(DAY, ORIENTATION_NED_TO_ENU), (NIGHT, ORIENTATION_NED_TO_ENU),
+                                           (DAY_GPS, ORIENTATION_FROM_HEADING)])
+def test_exported_rotations_point_along_the_exported_track(store: TrajectoryStore, shared_data: Path,
+                                                           tmp_path: Path, relative: str, how: str) -> None:
+    """RobotCar's INS rotations are body-to-NED (true north) beside positions on a map grid: in the
+    export both share one frame, so the body's forward axis, as evo reads it, points along the
+    direction of travel of the exported positions (median signed angle ~0, not the 1.37° of grid
+    convergence or the 90° of an NED/ENU mix-up)."""
+    trav = traversal(store, shared_data, relative)
+    every = curation.Sampled(np.arange(len(trav.trajectory)), 0.0, 0.0)
+    record = curation.sampled_export(trav, every, None)
+    assert export_orientations(trav.trajectory)[1] == how
+    (out,) = write_export_files(tmp_path / "all.tum", record, [trav], "tum")
+    evo = evo_io.read_tum_trajectory_file(str(out))
+    forward = np.array(evo.poses_se3)[:, :2, 0]
+    step = np.diff(evo.positions_xyz[:, :2], axis=0)
+    moving = np.linalg.norm(step, axis=1) > 0.5
+    angle = np.degrees(np.arctan2(step[:, 1], step[:, 0]) - np.arctan2(forward[:-1, 1], forward[:-1, 0]))
+    angle = (angle + 180.0) % 360.0 - 180.0
+    assert moving.sum() > 1000 and abs(float(np.median(angle[moving]))) < 0.2
+    # The NED -> ENU rotation maps the north and down axes onto y and -z.
     m = wxyz_to_matrix(NED_TO_ENU_WXYZ[None])[0]
     np.testing.assert_allclose(m @ [1, 0, 0], [0, 1, 0], atol=1e-15)
     np.testing.assert_allclose(m @ [0, 0, 1], [0, 0, -1], atol=1e-15)
-    day = traversal(store, shared_data, DAY).trajectory
-    assert day.orientations_wxyz is not None
-    np.testing.assert_allclose(export_orientations(day)[0], quat_multiply(NED_TO_ENU_WXYZ, day.orientations_wxyz))
 
 
 def test_invalid_poses_are_left_out_and_identity_without_orientation(tmp_path: Path) -> None:
@@ -172,7 +177,9 @@ def test_kitti_of_the_kitti_ground_truth_is_the_file_itself(store: TrajectorySto
 def test_correspondences_are_line_paired_files_in_one_frame(store: TrajectoryStore, shared_data: Path,
                                                             tmp_path: Path) -> None:
     """With both runs loaded about one origin, evo reads the reference and target files as paired
-    poses whose ground-plane distances are the matches' Δd (haversine, within its 0.3 % radius)."""
+    poses whose ground-plane distances are the matches' Δd: the haversine of the 6-decimal latitudes
+    and longitudes (a 0.11 × 0.07 m grid), so within 0.2 m; about their own origins they would be
+    hundreds of metres apart."""
     day = traversal(store, shared_data, DAY)
     origin = list(day.trajectory.meta.origin_lla or ())
     ref = traversal(store, shared_data, DAY, {"origin_lla": origin})
@@ -189,7 +196,7 @@ def test_correspondences_are_line_paired_files_in_one_frame(store: TrajectorySto
     assert len(a) == len(b) == int(hit.sum()) > 100
     np.testing.assert_allclose(b, tgt.trajectory.positions_xyz_m[found.matches[hit]], atol=1e-9)
     ground = np.linalg.norm(a[:, :2] - b[:, :2], axis=1)
-    assert np.all(np.abs(ground - found.delta_m[hit]) <= 0.005 * found.delta_m[hit] + 0.01)
+    assert np.all(np.abs(ground - found.delta_m[hit]) <= 0.005 * found.delta_m[hit] + 0.2)
 
     tum = write_export_files(tmp_path / "pairs.tum", record, [ref, tgt], "tum")
     assert [p.name for p in tum] == ["pairs_t0_reference.tum", "pairs_t0_target.tum"]

@@ -211,8 +211,9 @@ def _sdk_style_utm(times: np.ndarray, values: np.ndarray, queries: list[int]) ->
     import bisect
 
     out = []
+    stamps = times.tolist()
     for q in queries:
-        hi = min(max(bisect.bisect_right(times.tolist(), q), 1), len(times) - 1)
+        hi = min(max(bisect.bisect_right(stamps, q), 1), len(stamps) - 1)
         lo = hi - 1
         f = (q - int(times[lo])) / (int(times[hi]) - int(times[lo]))
         north, east, down = (values[lo, c] + f * (values[hi, c] - values[lo, c]) for c in (5, 6, 7))

@@ -168,7 +168,7 @@ def test_train_then_embed_from_the_folder(session: Session, app: tuple[TestClien
     assert inputs == {"trajectory": paths[0]} and params["every_m"] == summary["every_m"]
     assert run.run() is not None
     end = time.monotonic() + DEADLINE_S
-    while htmap.shown is None and time.monotonic() < end:
+    while htmap.shown is None and time.monotonic() < end and "failed" not in run.status.content:
         time.sleep(0.1)
     assert htmap.shown is not None, run.status.content
     assert len(htmap._cloud.points) == summary["count"]  # every embedded image is mapped

@@ -166,3 +166,46 @@ def test_clear_forgets_the_match_and_its_lines(layers: list[TrajectoryLayer], sh
     assert panel.match() is not None
     panel.clear()
     assert panel.result is None and panel.status.content == "Matched: —" and ("remove", {}) in scene.calls
+
+
+def test_export_format_choice_sends_tum_kitti_and_csv(layers: list[TrajectoryLayer], shared_data: Path,
+                                                      tmp_path: Path) -> None:
+    """"Export format" beside the downloads: TUM and KITTI (poses + times) files evo reads, CSV, and a
+    clear status for location classes, which are not poses."""
+    evo_io = pytest.importorskip("evo.tools.file_interface")
+    gui, downloads = Fake(), []
+    panel = curation_panel(gui, Fake(), lambda: layers, lambda name, data: downloads.append((name, data)),
+                           shared_data)
+    (_, dropdown), = [c for c in gui.calls if c[0] == "add_dropdown" and c[1]["args"] == ("Export format",)]
+    assert dropdown["options"] == ("json", "tum", "kitti", "csv") and panel.format.value == "json"
+    reference = layers[0]
+    stem = f"sampled_poses_{reference.loaded.id}"
+
+    panel.format.value = "tum"
+    panel.export_samples()
+    (name, data), = downloads
+    assert name == f"{stem}.tum"
+    (tmp_path / name).write_bytes(data)
+    evo = evo_io.read_tum_trajectory_file(str(tmp_path / name))
+    np.testing.assert_allclose(evo.positions_xyz, reference.loaded.trajectory.positions_xyz_m[reference.sampled],
+                               atol=1e-6)
+
+    downloads.clear()
+    panel.format.value = "kitti"
+    panel.export_samples()
+    assert [n for n, _ in downloads] == [f"{stem}.txt", f"{stem}_times.txt"]
+    assert len(downloads[0][1].splitlines()) == len(downloads[1][1].splitlines()) == len(reference.sampled)
+
+    downloads.clear()
+    panel.refresh_targets()
+    panel.format.value = "tum"
+    panel.export_correspondences()
+    pairs = f"correspondences_{reference.loaded.id}"
+    assert [n for n, _ in downloads] == [f"{pairs}_t0_reference.tum", f"{pairs}_t0_target.tum"]
+
+    downloads.clear()
+    assert panel.export_location_classes() is None and "choose json or csv" in panel.status.content
+    panel.format.value = "csv"
+    data = panel.export_location_classes()
+    assert data is not None and data.startswith(b"class,location,traversal,pose,image\n")
+    assert [n for n, _ in downloads] == [f"location_classes_{reference.loaded.id}.csv"]

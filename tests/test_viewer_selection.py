@@ -41,7 +41,12 @@ def test_details_without_gps(store: tuple[TrajectoryStore, Path]) -> None:
     loaded = open_(store, "kitti/poses/00.txt")
     rows = dict(pose_details(loaded, 3))
     assert rows["Lat"] == rows["Lon"] == rows["Alt"] == NONE
-    assert "openstreetmap" not in details_markdown(loaded, 3, "kitti")
+    text = details_markdown(loaded, 3, "kitti")
+    assert "openstreetmap" not in text
+    # Both path lengths, the ground plane named as KITTI's camera frame declares it.
+    summary = loaded.summary
+    assert f"Length: 3D {summary['path_length_3d_m']:.1f} m · ground plane x-z (up -y) " \
+           f"{summary['path_length_ground_m']:.1f} m" in text
 
 
 def test_scene_is_z_up_for_every_demo_format(store: tuple[TrajectoryStore, Path]) -> None:

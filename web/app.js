@@ -1,11 +1,14 @@
-// Minimal data-root browser: lists folders through /api/files, loads a file through
-// /api/trajectories and shows its summary; links the plugins' pages. No build step; plain ES module.
+// Minimal data-root browser: lists folders through /api/files, marks the files a parser recognises
+// (/api/found) with a "load" button (summary through /api/trajectories) and a 3D-viewer deep link
+// (/viewer/?load=<path>), lists the trajectories found under the folder; links the plugins' pages.
+// No build step; plain ES module.
 
 const listing = document.querySelector("#listing tbody");
 const crumbs = document.querySelector("#crumbs");
 const status = document.querySelector("#status");
 const summary = document.querySelector("#summary");
 const parserSelect = document.querySelector("#parser");
+const foundList = document.querySelector("#found");
 
 async function getJSON(url, options) {
   const response = await fetch(url, options);
@@ -25,6 +28,12 @@ function humanSize(bytes) {
   return `${bytes.toFixed(i ? 1 : 0)} ${units[i]}`;
 }
 
+// The viewer's deep link opening ``paths`` (docs/viewer.md): load=<path> per file, in order.
+function viewerLink(paths) {
+  const query = paths.map((p) => `load=${encodeURIComponent(p).replaceAll("%2F", "/")}`).join("&");
+  return `/viewer/?${query}`;
+}
+
 function cell(row, text, cls) {
   const td = row.insertCell();
   td.textContent = text;
@@ -33,7 +42,10 @@ function cell(row, text, cls) {
 }
 
 async function showFolder(path) {
-  const entries = await getJSON(`/api/files/${encodePath(path)}`);
+  const [entries, found] = await Promise.all([
+    getJSON(`/api/files/${encodePath(path)}`), getJSON(`/api/found/${encodePath(path)}`)]);
+  const recognised = new Map(found.trajectories.map((t) => [t.path, t]));
+  showFound(found);
   crumbs.textContent = "/" + path;
   listing.replaceChildren();
   if (path) entries.unshift({ name: "..", type: "directory", size: 0, mtime: "" });
@@ -49,15 +61,46 @@ async function showFolder(path) {
     if (entry.type === "directory") {
       name.addEventListener("click", () => showFolder(child).catch(fail));
     } else {
-      const load = document.createElement("button");
-      load.textContent = "load";
-      load.addEventListener("click", () => loadTrajectory(child).catch(fail));
       const raw = document.createElement("a");
       raw.href = `/files/${encodePath(child)}`;
       raw.textContent = "raw";
-      actions.append(load, " ", raw);
+      const trajectory = recognised.get(child);
+      if (trajectory) {  // only files a parser recognises can be loaded
+        row.classList.add("trajectory");
+        const load = document.createElement("button");
+        load.textContent = "load";
+        load.title = `read with ${trajectory.parser}`;
+        load.addEventListener("click", () => loadTrajectory(child).catch(fail));
+        const view = document.createElement("a");
+        view.href = viewerLink([child]);
+        view.textContent = "3D";
+        view.className = "view";
+        actions.append(load, " ", view, " ", raw);
+      } else {
+        actions.append(raw);
+      }
     }
   }
+}
+
+// The trajectories under the folder (all levels), each a viewer link; all of them in one link too.
+function showFound(found) {
+  foundList.replaceChildren();
+  const items = found.trajectories;
+  const head = document.querySelector("#found-head");
+  head.textContent = items.length ? `Trajectories under /${found.folder} (${items.length}${found.truncated ? "+" : ""})`
+                                  : `No trajectories found under /${found.folder}`;
+  for (const t of items) {
+    const li = document.createElement("li");
+    const link = document.createElement("a");
+    link.href = viewerLink([t.path]);
+    link.textContent = t.path;
+    li.append(link, ` — ${t.parser}${t.poses === null ? "" : `, ${t.poses} poses`}`);
+    foundList.append(li);
+  }
+  const all = document.querySelector("#found-all");
+  all.hidden = items.length < 2;
+  all.href = viewerLink(items.slice(0, 16).map((t) => t.path));
 }
 
 async function loadTrajectory(path) {

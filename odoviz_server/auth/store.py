@@ -82,36 +82,46 @@ class UserStore:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=10.0)
-        self._db.row_factory = sqlite3.Row
-        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db: sqlite3.Connection | None = None
+        db = self._conn()
         with contextlib.suppress(OSError):  # e.g. a file another account owns: leave its mode
             self.path.chmod(0o600)
         with self._lock:
-            version = int(self._db.execute("PRAGMA user_version").fetchone()[0])
+            version = int(db.execute("PRAGMA user_version").fetchone()[0])
             if version > SCHEMA_VERSION:
                 raise ConfError(f"{self.path.name}: users database schema {version} is newer than this "
                                 f"server's ({SCHEMA_VERSION}); upgrade odoviz-server")
             if version == 0:
-                self._db.execute("BEGIN IMMEDIATE")
-                if int(self._db.execute("PRAGMA user_version").fetchone()[0]) == 0:  # another process won
+                db.execute("BEGIN IMMEDIATE")
+                if int(db.execute("PRAGMA user_version").fetchone()[0]) == 0:  # another process won
                     for statement in filter(str.strip, _SCHEMA.split(";")):
-                        self._db.execute(statement)
-                    self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
-                self._db.execute("COMMIT")
+                        db.execute(statement)
+                    db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+                db.execute("COMMIT")
+
+    def _conn(self) -> sqlite3.Connection:
+        """The connection, opened again after :meth:`close` (an app may be started and stopped
+        several times, e.g. by test clients; its shutdown closes the store)."""
+        if self._db is None:
+            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=10.0)
+            self._db.row_factory = sqlite3.Row
+            self._conn().execute("PRAGMA journal_mode=WAL")
+        return self._db
 
     def close(self) -> None:
         with self._lock:
-            self._db.close()
+            if self._db is not None:
+                self._db.close()
+                self._db = None
 
     def _one(self, sql: str, args: tuple[Any, ...] = ()) -> sqlite3.Row | None:
         with self._lock:
-            row: sqlite3.Row | None = self._db.execute(sql, args).fetchone()
+            row: sqlite3.Row | None = self._conn().execute(sql, args).fetchone()
             return row
 
     def _run(self, sql: str, args: tuple[Any, ...] = ()) -> int:
         with self._lock:
-            return self._db.execute(sql, args).rowcount
+            return self._conn().execute(sql, args).rowcount
 
     # -- users -----------------------------------------------------------------------------------
     def add(self, name: str, password: str, role: str = "user") -> User:
@@ -136,7 +146,7 @@ class UserStore:
 
     def list(self) -> builtins.list[User]:
         with self._lock:
-            rows = self._db.execute("SELECT name, role, created_at FROM users ORDER BY name").fetchall()
+            rows = self._conn().execute("SELECT name, role, created_at FROM users ORDER BY name").fetchall()
         return [User(r["name"], r["role"], r["created_at"]) for r in rows]
 
     def has_users(self) -> bool:
@@ -147,17 +157,22 @@ class UserStore:
         self.get(name)
         encoded = hash_password(password)
         with self._lock:
-            self._db.execute("UPDATE users SET password_hash = ? WHERE name = ?", (encoded, name))
-            self._db.execute("DELETE FROM sessions WHERE user = ?", (name,))
+            self._conn().execute("UPDATE users SET password_hash = ? WHERE name = ?", (encoded, name))
+            self._conn().execute("DELETE FROM sessions WHERE user = ?", (name,))
 
     def remove(self, name: str) -> None:
         """Delete an account with its tokens and sessions (NotFoundError when there is none)."""
         with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
-            gone = self._db.execute("DELETE FROM users WHERE name = ?", (name,)).rowcount
-            self._db.execute("DELETE FROM tokens WHERE user = ?", (name,))
-            self._db.execute("DELETE FROM sessions WHERE user = ?", (name,))
-            self._db.execute("COMMIT")
+            db = self._conn()
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                gone = db.execute("DELETE FROM users WHERE name = ?", (name,)).rowcount
+                db.execute("DELETE FROM tokens WHERE user = ?", (name,))
+                db.execute("DELETE FROM sessions WHERE user = ?", (name,))
+                db.execute("COMMIT")
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
         if not gone:
             raise NotFoundError(f"no user {name!r}")
 
@@ -185,7 +200,7 @@ class UserStore:
         """``name``'s tokens (id, label, created_at, last_used_at), never the tokens themselves."""
         self.get(name)
         with self._lock:
-            rows = self._db.execute("SELECT id, label, created_at, last_used_at FROM tokens WHERE user = ? "
+            rows = self._conn().execute("SELECT id, label, created_at, last_used_at FROM tokens WHERE user = ? "
                                     "ORDER BY created_at", (name,)).fetchall()
         return [dict(r) for r in rows]
 
@@ -210,8 +225,8 @@ class UserStore:
         self.get(name)
         sid, now = secrets.token_urlsafe(32), time.time()
         with self._lock:
-            self._db.execute("DELETE FROM sessions WHERE expires_at < ?", (now,))
-            self._db.execute("INSERT INTO sessions (id_hash, user, created_at, expires_at) VALUES (?,?,?,?)",
+            self._conn().execute("DELETE FROM sessions WHERE expires_at < ?", (now,))
+            self._conn().execute("INSERT INTO sessions (id_hash, user, created_at, expires_at) VALUES (?,?,?,?)",
                              (_digest(sid), name, now, now + ttl_s))
         return sid
 

@@ -50,6 +50,19 @@ class ProgressBar:
         self.stream.flush()
 
 
+def out_path(text: str) -> Path:
+    """argparse ``type`` of every ``--out``: the path, if its folder exists. A missing folder is
+    refused (exit 2, nothing written) rather than created: a typo must not leave stray folders
+    behind a successful-looking run (docs/decisions.md)."""
+    path = Path(text)
+    folder = path.parent
+    if not folder.is_dir():
+        what = "is not a folder" if folder.exists() else "does not exist"
+        raise argparse.ArgumentTypeError(f"{text}: the folder {str(folder)!r} {what} (create it first; "
+                                         "nothing was written)")
+    return path
+
+
 def settings_from_args(args: argparse.Namespace, data_root: Path | None = None) -> Any:
     """Settings from the environment with the command's --data/--state-dir/--plugins-dir/--host/--port."""
     from odoviz_server.settings import settings_from_env

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from odoviz_server.cli.common import ProgressBar, make_store, open_file
+from odoviz_server.cli.common import ProgressBar, make_store, open_file, out_path
 from odoviz_server.errors import ConfError
 from odoviz_server.model.thresholds import threshold_text
 
@@ -34,9 +34,10 @@ def add_curation_commands(sub: Any, common: argparse.ArgumentParser) -> None:
     sample.set_defaults(command=cmd_sample)
 
     match = sub.add_parser("match", parents=[common],
-                           help="match a reference's sampled poses in other traversals; write the correspondences")
-    match.add_argument("query", type=Path, help="the reference traversal (its sampled poses are the queries)")
-    match.add_argument("refs", type=Path, nargs="+", metavar="REF", help="traversals to find matches in")
+                           help="match QUERY's sampled poses in the REF traversals; write the correspondences")
+    match.add_argument("query", type=Path, metavar="QUERY", help="the query traversal: its sampled poses are the queries")
+    match.add_argument("refs", type=Path, nargs="+", metavar="REF",
+                       help="the reference traversals: each query's match is searched in each of them")
     _add_load_options(match)
     _add_sampling_options(match)
     match.add_argument("--all", action="store_true", help="use every valid pose of QUERY (no sampling)")
@@ -65,7 +66,7 @@ def _add_load_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--conf", default=None, help="parser conf as JSON, for every file")
     p.add_argument("--base", type=Path, default=None,
                    help="write paths relative to this folder (the data root) where inside it (default: absolute)")
-    p.add_argument("--out", type=Path, required=True,
+    p.add_argument("--out", type=out_path, required=True,
                    help="export file to write (other files of a TUM/KITTI export are named after it)")
 
 

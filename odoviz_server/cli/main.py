@@ -19,6 +19,7 @@ from odoviz_server import __version__
 from odoviz_server.cli.common import (
     ProgressBar,
     make_store,
+    out_path,
     open_file,
     registry_from_args,
     settings_from_args,
@@ -87,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--parser", default=None, help="parser name (default: detect)")
         p.add_argument("--conf", default=None, help='parser conf as JSON, e.g. \'{"camera": "stereo_left"}\'')
         if name == "parse":
-            p.add_argument("--out", type=Path, default=None, help="write here instead of stdout")
+            p.add_argument("--out", type=out_path, default=None, help="write here instead of stdout")
             p.add_argument("--fields", default=None, help="comma-separated pose fields (default: all)")
         else:
             p.add_argument("--json", action="store_true", help="print JSON")
@@ -160,11 +161,12 @@ def cmd_parsers(args: argparse.Namespace) -> int:
 
         sys.stdout.write(orjson.dumps([asdict(i) for i in infos], option=orjson.OPT_INDENT_2).decode() + "\n")
         return 0
-    width = max(len(i.name) for i in infos) if infos else 4
-    for i in infos:
-        sampling = i.default_sampling
-        deg = threshold_text(sampling.get("every_deg"), "inf")
-        print(f"{i.name:<{width}}  {i.dataset:<16} sample {sampling['every_m']:g} m / {deg} deg  {i.description}")
+    # Every column as wide as its longest cell, so long names and datasets keep the columns in line.
+    rows = [(i.name, i.dataset, f"sample {i.default_sampling['every_m']:g} m / "
+             f"{threshold_text(i.default_sampling.get('every_deg'), 'inf')} deg", i.description) for i in infos]
+    widths = [max((len(r[k]) for r in rows), default=0) for k in range(3)]
+    for name, dataset, sampling, description in rows:
+        print(f"{name:<{widths[0]}}  {dataset:<{widths[1]}}  {sampling:<{widths[2]}}  {description}")
     return 0
 
 
@@ -215,7 +217,7 @@ def format_summary(summary: dict[str, Any]) -> list[str]:
         return str(v)
 
     keys = ("parser", "dataset", "poses", "valid_poses", "pose_source", "time_start_s", "time_end_s",
-            "duration_s", "path_length_m", "bbox_min_m", "bbox_max_m", "frame", "origin_lla", "cameras",
+            "duration_s", "path_length_3d_m", "path_length_ground_m", "ground_plane", "bbox_min_m", "bbox_max_m", "frame", "origin_lla", "cameras",
             "has_gps", "point_cloud_points", "notes")
     width = max(len(k) for k in keys)
     return [f"{k:<{width}}  {fmt(summary[k])}" for k in keys if k in summary]

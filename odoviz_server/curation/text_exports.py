@@ -104,19 +104,48 @@ def export_orientations(traj: Trajectory) -> tuple[np.ndarray, str]:
     """(N, 4) body-to-frame quaternions (w, x, y, z) for every pose of ``traj``, and their origin.
 
     ENU (GPS) frames have x east, y north, z up, so a heading h (clockwise from north) is a rotation
-    of 90° − h about z that takes the body's forward x axis onto the direction of travel.
+    of 90° − h about z that takes the body's forward x axis onto the direction of travel. Rotations
+    given against true north (NED orientations, headings) are then turned by :func:`frame_yaw_rad`
+    onto the positions' own axes (e.g. a UTM grid, whose north is not true north).
     """
     n = len(traj)
     if traj.orientations_wxyz is not None:
         if traj.meta.origin_lla is not None and NED_MARK in traj.meta.frame:
             # ENU positions with body-to-NED orientations (RobotCar INS, St Lucia): a TUM/KITTI pose
             # needs both in one frame. NED -> ENU swaps north and east and flips down.
-            return quat_multiply(NED_TO_ENU_WXYZ, traj.orientations_wxyz), ORIENTATION_NED_TO_ENU
+            enu = quat_multiply(NED_TO_ENU_WXYZ, traj.orientations_wxyz)
+            return quat_multiply(_yaw_wxyz(frame_yaw_rad(traj)), enu), ORIENTATION_NED_TO_ENU
         return np.asarray(traj.orientations_wxyz), ORIENTATION_AS_LOADED
     if traj.headings_deg is not None and traj.meta.origin_lla is not None:
-        half = np.radians(90.0 - traj.headings_deg) / 2
-        return np.column_stack([np.cos(half), np.zeros(n), np.zeros(n), np.sin(half)]), ORIENTATION_FROM_HEADING
+        yaw = np.radians(90.0 - traj.headings_deg) + frame_yaw_rad(traj)
+        return _yaw_wxyz(yaw) * np.ones((n, 1)), ORIENTATION_FROM_HEADING
     return np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), ORIENTATION_IDENTITY
+
+
+def frame_yaw_rad(traj: Trajectory) -> float:
+    """The angle (radians, counter-clockwise about up) from true ENU about ``meta.origin_lla`` to the
+    axes of ``positions_xyz_m``: 0 for ENU positions; for UTM grid positions the meridian convergence
+    (where grid north lies east of true north, a true-north vector points left of grid north). Estimated from the data (least squares over the poses' ground-plane offsets from
+    the origin, GPS against positions), so it holds whatever projection a parser used; 0 without GPS."""
+    if traj.gps_lla is None or traj.meta.origin_lla is None:
+        return 0.0
+    from odoviz_server.model.geo import lla_to_enu
+
+    ok = traj.valid & np.isfinite(traj.gps_lla).all(axis=1) & np.isfinite(traj.positions_xyz_m).all(axis=1)
+    if not ok.any():
+        return 0.0
+    a = lla_to_enu(traj.gps_lla[ok], traj.meta.origin_lla)[:, :2]
+    b = traj.positions_xyz_m[ok, :2]
+    cross = float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
+    dot = float(np.sum(a * b))
+    return float(np.arctan2(cross, dot)) if abs(cross) + abs(dot) > 0 else 0.0
+
+
+def _yaw_wxyz(yaw_rad: np.ndarray | float) -> np.ndarray:
+    """(..., 4) quaternions of rotations by ``yaw_rad`` about z."""
+    half = np.asarray(yaw_rad, np.float64) / 2
+    zero = np.zeros_like(half)
+    return np.stack([np.cos(half), zero, zero, np.sin(half)], axis=-1)
 
 
 def pose_rows(traj: Trajectory, positions: np.ndarray) -> PoseRows:

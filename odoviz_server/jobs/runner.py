@@ -327,7 +327,8 @@ class JobRunner:
 
     # -- executor events (EventSink) -------------------------------------------------------------
     def started(self, job_id: str, node: str | None = None) -> None:
-        self._db().update(job_id, only_if=("queued",), status="running", started_at=time.time(), node=node)
+        self._db().update(job_id, only_if=("queued",), status="running", started_at=time.time())
+        self._db().update(job_id, only_if=ACTIVE, node=node)  # a retry on another node says so
 
     def progress(self, job_id: str, fraction: float, message: str) -> None:
         with self._lock:

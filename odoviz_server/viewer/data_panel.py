@@ -1,10 +1,12 @@
 """Folder "Data" (a ``ViewerPanel``): browse the data root, load a file, list and remove what is loaded.
 
 Labels are a contract (tests, docs/viewer.md): markdown of the current folder, dropdowns "Folder"
-and "File", text "Path", dropdown "Parser", button "Load", the status markdown (``Drew N poses of
-… in T s.``, an error, ``Removed …``, then the ``Loaded:`` list), dropdown "Loaded" and button
-"Remove". The panel owns opening a file (path confinement, the shared store, the memoised sampling
-steps) and saying how it went; drawing it is the tab's ``add``.
+and "Trajectory" (the files under the folder that a parser recognises, ``model/found.py``, each
+shown with its parser and, once loaded, its pose count), text "Path", dropdown "Parser", button
+"Load", the status markdown (``Drew N poses of … in T s.``, an error, ``Removed …``, then the
+``Loaded:`` list), dropdown "Loaded" and button "Remove". The panel owns opening a file (path
+confinement, the shared store, the memoised sampling steps) and saying how it went; drawing it is
+the tab's ``add``.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from collections.abc import Sequence
 
 from odoviz_server.curation.pipelines import cached_steps
 from odoviz_server.errors import OdovizError
+from odoviz_server.model.found import Found, find_trajectories, poses_by_path
 from odoviz_server.paths import resolve_in_root
 from odoviz_server.viewer.browse import HERE, list_folder, navigate
 from odoviz_server.viewer.extensions import PanelContext
@@ -22,7 +25,7 @@ from odoviz_server.viewer.layers import TrajectoryLayer
 from odoviz_server.viewer.panels import NONE_LOADED
 from odoviz_server.viewer.widgets import set_value
 
-NO_FILES = "(no files)"
+NO_TRAJECTORIES = "(no trajectories found)"
 
 
 class DataPanel:
@@ -39,12 +42,15 @@ class DataPanel:
         self._listed: tuple[str, ...] = ()
         self._message = ""
         self.listing = list_folder(self.root, "")
+        self.found = self._find("")
+        self._choices: dict[str, str] = {}
         gui = context.gui
         with gui.add_folder("Data"):
             self.where = gui.add_markdown(self._where_text())
             self.folder = gui.add_dropdown("Folder", self.listing.folder_options(), initial_value=HERE,
                                            hint="open a sub-folder (.. goes up)")
-            self.file = gui.add_dropdown("File", self._file_options(), hint="a trajectory file of this folder")
+            self.file = gui.add_dropdown("Trajectory", self._file_options(),
+                                         hint="a file under this folder that a parser recognises")
             self.path = gui.add_text("Path", initial_value=self._default_path(),
                                      hint="file to load, relative to the data root")
             self.parser = gui.add_dropdown("Parser", ("auto", *parsers), initial_value="auto")
@@ -95,10 +101,17 @@ class DataPanel:
 
     # -- ViewerPanel -----------------------------------------------------------------------------
     def layers_changed(self) -> None:
-        """Keep the list current; say which trajectories went (whoever removed them)."""
+        """Keep the list current; say which trajectories went (whoever removed them); the
+        Trajectory chooser now knows the pose counts of what was loaded."""
         labels = {layer.label for layer in self.tab.layers}
         gone = [label for label in self._listed if label not in labels]
         self.show(f"Removed {', '.join(gone)}." if gone else None)
+        with self._lock:
+            options = self._file_options()
+            if tuple(self.file.options) != options:
+                chosen = self._chosen_path()
+                self.file.options = options
+                self._select_path(chosen)
 
     def redraw(self) -> None:
         """Nothing drawn here."""
@@ -135,24 +148,48 @@ class DataPanel:
                 self.show(e.message)
                 return
             self.listing = listing
+            self.found = self._find(listing.folder)
             self.where.content = self._where_text()
             self.folder.options = listing.folder_options()
             set_value(self.folder, HERE)
             self.file.options = self._file_options()
             set_value(self.path, self._default_path())
 
+    def _find(self, folder: str) -> Found:
+        try:
+            return find_trajectories(self.root, folder, self.context.store.registry,
+                                     known_poses=poses_by_path(self.context.store.summaries()))
+        except OdovizError:
+            return Found(folder, ())
+
     def _pick_file(self) -> None:
-        name = self.file.value
-        if name != NO_FILES:
-            set_value(self.path, self.listing.file_path(name))
+        path = self._choices.get(str(self.file.value))
+        if path is not None:
+            set_value(self.path, path)
 
     def _file_options(self) -> tuple[str, ...]:
-        return self.listing.files or (NO_FILES,)
+        """Labels of the found trajectories (pose counts of those loaded meanwhile refreshed)."""
+        known = poses_by_path(self.context.store.summaries())
+        folder = self.found.folder
+        self._choices = {}
+        for t in self.found.trajectories:
+            label = type(t)(t.path, t.parser, t.dataset, known.get((t.path, t.parser), t.poses)).label(folder)
+            self._choices[label] = t.path
+        return tuple(self._choices) or (NO_TRAJECTORIES,)
+
+    def _chosen_path(self) -> str | None:
+        return self._choices.get(str(self.file.value))
+
+    def _select_path(self, path: str | None) -> None:
+        label = next((label for label, p in self._choices.items() if p == path), None)
+        if label is not None and self.file.value != label:
+            set_value(self.file, label)
 
     def _default_path(self) -> str:
-        files = self.listing.files
-        return self.listing.file_path(files[0]) if files else ""
+        found = self.found.trajectories
+        return found[0].path if found else ""
 
     def _where_text(self) -> str:
-        more = " (more entries than shown)" if self.listing.truncated else ""
-        return f"Folder: `/{self.listing.folder}`{more}"
+        more = " (more entries than shown)" if self.listing.truncated or self.found.truncated else ""
+        count = len(self.found.trajectories)
+        return f"Folder: `/{self.listing.folder}`{more}: {count} trajector{'y' if count == 1 else 'ies'} found"

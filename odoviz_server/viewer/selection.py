@@ -59,10 +59,20 @@ def pose_links(loaded: LoadedTrajectory, index: int) -> str:
 
 def details_markdown(loaded: LoadedTrajectory, index: int, label: str) -> str:
     """The info panel's markdown: the trajectory's label, the table of :func:`pose_details`, links."""
-    lines = [f"**{label}**", "", "| | |", "|---|---|"]
+    lines = [f"**{label}**", "", *([lengths, ""] if (lengths := lengths_line(loaded.summary)) else []),
+             "| | |", "|---|---|"]
     lines += [f"| {key} | {value} |" for key, value in pose_details(loaded, index)]
     links = pose_links(loaded, index)
     return "\n".join(lines + (["", links] if links else []))
+
+
+def lengths_line(summary: dict[str, object]) -> str:
+    """The trajectory's 3D and ground-plane path lengths, e.g. ``Length: 3D 3725.1 m · ground plane
+    x-z (up -y) 3722.3 m`` ("" for a summary without them)."""
+    length_3d, ground, plane = (summary.get(k) for k in ("path_length_3d_m", "path_length_ground_m", "ground_plane"))
+    if not isinstance(length_3d, float | int) or not isinstance(ground, float | int):
+        return ""
+    return f"Length: 3D {length_3d:.1f} m · ground plane {plane} {ground:.1f} m"
 
 
 def _timestamp(seconds: float) -> str:

@@ -32,7 +32,7 @@ def test_load_through_the_file_browser_draws_red_to_orange(open_viewer: Any) -> 
     for folder in ("oxford_robotcar/", "2014-11-14-12-05-31/", "gps/"):
         choose(page, "Folder", folder)
     page.get_by_text(f"/{RUN}/gps").wait_for()
-    choose(page, "File", "ins.csv")
+    choose(page, "Trajectory", "ins.csv (robotcar_ins)")  # found there: gps.csv is the other
     page.wait_for_function("() => [...document.querySelectorAll('input')].some(i => i.value.endsWith('gps/ins.csv'))")
     page.get_by_role("button", name="Load", exact=True).click()
     page.get_by_text(re.compile(r"^Drew 5596 poses")).wait_for()

@@ -1,0 +1,70 @@
+"""The pages work under the server's Content-Security-Policy (api/security.py): Chromium reports no
+violation while the home page, the viewer (viser's inline loader, WebAssembly, the websocket), the
+review page and the API docs load and run."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+
+pytestmark = pytest.mark.browser
+
+# Recorded from the start of every document: the event the browser fires for each blocked thing.
+RECORD = """window.__csp = [];
+document.addEventListener('securitypolicyviolation',
+  e => window.__csp.push(`${e.violatedDirective} ${e.blockedURI}`));"""
+
+
+@pytest.fixture()
+def open_page(browser: Any, viewer_url: str) -> Iterator[Callable[[str], tuple[Any, list[str]]]]:
+    """Opens ``path`` of the demo server in a new context: (page, console lines about CSP)."""
+    base = viewer_url.removesuffix("/viewer/")
+    contexts: list[Any] = []
+
+    def opener(path: str) -> tuple[Any, list[str]]:
+        context = browser.new_context(viewport={"width": 1200, "height": 800})
+        contexts.append(context)
+        page = context.new_page()
+        page.set_default_timeout(30_000)
+        page.add_init_script(RECORD)
+        console: list[str] = []
+        page.on("console", lambda m: console.append(m.text) if "Content Security Policy" in m.text else None)
+        response = page.goto(base + path)
+        assert response is not None and "content-security-policy" in response.headers
+        return page, console
+
+    yield opener
+    for context in contexts:
+        context.close()
+
+
+def violations(page: Any, console: list[str]) -> list[str]:
+    return [*page.evaluate("window.__csp"), *console]
+
+
+def test_home_page(open_page):
+    page, console = open_page("/")
+    page.locator("#listing tr td").first.wait_for()  # the listing came from the API
+    page.locator("#plugin-pages a").first.wait_for()  # and the plugin links from /api/plugins
+    assert violations(page, console) == []
+
+
+def test_viewer_runs_its_inline_loader_and_websocket(open_page):
+    page, console = open_page("/viewer/")
+    page.get_by_text("Loaded: none").wait_for()  # the app ran and its websocket got viser's GUI
+    assert violations(page, console) == []
+
+
+def test_review_page(open_page):
+    page, console = open_page("/plugins/retrieval_review/review.html")
+    page.locator("#folder, select, input").first.wait_for()
+    page.wait_for_load_state("networkidle")
+    assert violations(page, console) == []
+
+
+def test_api_docs(open_page):
+    page, console = open_page("/docs")
+    page.locator(".swagger-ui .info").wait_for()
+    assert violations(page, console) == []
