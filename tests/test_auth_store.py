@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from odoviz_server.auth import (
-    AuthGate,
     AuthenticationRequired,
+    AuthGate,
     LoginFailed,
     User,
     UserStore,

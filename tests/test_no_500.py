@@ -238,7 +238,7 @@ def test_a_kitti_file_cut_inside_its_last_line_is_refused(client: TestClient, ro
 def test_a_kitti_file_without_a_final_newline_still_loads(client: TestClient, root: Path) -> None:
     (root / "kitti" / "poses" / "00.txt").write_text(kitti_text(30).rstrip("\n"))
     answer = client.post("/api/trajectories", json={"path": KITTI})
-    assert answer.status_code == 200 and answer.json()["n_poses"] == 30, answer.text
+    assert answer.status_code == 200 and answer.json()["poses"] == 30, answer.text
 
 
 def test_a_cut_kitti_times_file_is_refused(client: TestClient, root: Path) -> None:

@@ -212,3 +212,96 @@ def test_times_file_problems(tmp_path):
     expect_error(poses, 4, file=times)  # one too many
     times.write_text("0.0\nsoon\n0.2\n")
     expect_error(poses, 2, file=times)
+
+
+# -- estimates beside ground truth, times files of estimators' layouts ----------------------------
+
+
+def test_estimate_beside_real_ground_truth_times(tmp_path, shared_data):
+    """An estimate named as evo's (``KITTI_00_ORB.txt``) beside ``KITTI_00_gt_times.txt`` gets the real
+    times (470.58 s), not index × 0.1 s (454.0 s), and is not called ground truth."""
+    real = shared_data / "kitti_odometry"
+    (tmp_path / "KITTI_00_gt_times.txt").symlink_to(real / "KITTI_00_gt_times.txt")
+    estimate = tmp_path / "KITTI_00_ORB.txt"
+    estimate.symlink_to(real / "KITTI_00_gt.txt")  # the same 4541 lines stand in for an estimate
+    traj = load(estimate)
+    assert traj.timestamps_s[-1] == pytest.approx(470.5816) and not traj.meta.notes
+    assert traj.meta.source_files[1].endswith("KITTI_00_gt_times.txt")
+    assert traj.meta.pose_source.startswith("estimated poses")
+    assert "ground-truth" in load(real / "KITTI_00_gt.txt").meta.pose_source
+
+
+@pytest.mark.parametrize("layout", ["results/orb_slam2/data/00.txt", "results/orb_slam2/00.txt"])
+def test_times_file_of_an_estimators_results_folder(tmp_path, layout):
+    """KITTI devkit results (``results/<method>/data/NN.txt``) below the dataset's ``sequences/NN/times.txt``
+    (or ``dataset/sequences/...``), also through the CLI's opener (confined to companion_folder)."""
+    from odoviz_server.io.confined import ConfinedFiles
+
+    for n, top in enumerate(("", "dataset/")):
+        base = tmp_path / str(n)
+        times = base / f"{top}sequences" / "00" / "times.txt"
+        times.parent.mkdir(parents=True, exist_ok=True)
+        times.write_text("0.0\n0.25\n0.5\n")
+        estimate = base / layout
+        estimate.parent.mkdir(parents=True, exist_ok=True)
+        estimate.write_text("\n".join(straight(3)) + "\n")
+        files = ConfinedFiles.beside(estimate, KittiParser.companion_folder(estimate))
+        traj = KittiParser(files).load(estimate, KittiParser.resolve_conf({}))
+        assert traj.timestamps_s.tolist() == [0.0, 0.25, 0.5], (top, layout)
+        assert traj.meta.source_files[1] == str(times)
+        assert traj.meta.pose_source.startswith("estimated poses")
+
+
+def test_conf_times_file_names_it(tmp_path):
+    poses = write_poses(tmp_path, straight(3), ["0", "1", "2"])  # the official times.txt exists too ...
+    (poses.parent / "my_times.txt").write_text("0.0\n0.5\n1.0\n")
+    traj = load(poses, times_file="my_times.txt")  # ... but the conf's file wins
+    assert traj.timestamps_s.tolist() == [0.0, 0.5, 1.0]
+    assert KittiParser.companions(poses, {"times_file": "my_times.txt"}) == [poses.parent / "my_times.txt"]
+    from odoviz_server.errors import NotFoundError
+    with pytest.raises(NotFoundError, match="missing.txt"):
+        load(poses, times_file="missing.txt")
+
+
+def test_conf_times_file_goes_through_the_confined_opener(tmp_path):
+    from odoviz_server.errors import NotFoundError, PathError
+    from odoviz_server.io.confined import ConfinedFiles
+
+    root = tmp_path / "root"
+    poses = write_poses(root, straight(3))
+    (tmp_path / "secret.txt").write_text("0\n1\n2\n")
+    (poses.parent / "link.txt").symlink_to(tmp_path / "secret.txt")
+    parser = KittiParser(ConfinedFiles(root))
+    with pytest.raises(PathError, match="leads outside") as info:  # a planted link: refused, never read
+        parser.load(poses, KittiParser.resolve_conf({"times_file": "link.txt"}))
+    assert "0\n1" not in str(info.value)
+    with pytest.raises(NotFoundError):  # lexically outside the root: it does not exist for the opener
+        parser.load(poses, KittiParser.resolve_conf({"times_file": "../../../secret.txt"}))
+
+
+@pytest.mark.parametrize("path, truth", [
+    ("kitti/poses/00.txt", True),
+    ("dataset/poses/07.txt", True),
+    ("evo/KITTI_00_gt.txt", True),
+    ("gt/00.txt", True),
+    ("groundtruth/00.txt", True),
+    ("evo/KITTI_00_ORB.txt", False),
+    ("evo/KITTI_00_SPTAM.txt", False),
+    ("results/orb_slam2/data/00.txt", False),
+    ("orb/CameraTrajectory.txt", False),
+])
+def test_ground_truth_only_where_name_or_folder_says_so(path, truth):
+    from odoviz_server.parsers.kitti import is_ground_truth, pose_source
+
+    assert is_ground_truth(Path(path)) is truth
+    assert pose_source(Path(path)).startswith("ground-truth" if truth else "estimated")
+
+
+def test_summary_lengths_on_the_camera_frame_ground_plane(shared_data):
+    traj = load(shared_data / "kitti_odometry" / "KITTI_00_gt.txt")
+    summary = summarize(traj, KittiParser)
+    assert summary["ground_plane"] == "x-z (up -y)" and KittiParser.up_axis == "-y"
+    assert summary["path_length_ground_m"] == summary["path_length_m"]
+    p = traj.positions_xyz_m
+    assert summary["path_length_3d_m"] == pytest.approx(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+    assert summary["path_length_ground_m"] < summary["path_length_3d_m"] < 1.01 * summary["path_length_ground_m"]

@@ -213,3 +213,45 @@ def test_comma_separated_file_forced_into_tum_says_so(tmp_path):
     assert "comma-separated" in err.reason and "expected 8 fields" not in err.reason
     spaced = "1.0, 0, 0, 0, 0, 0, 0, 1\n"  # 8 fields by whitespace, but with commas stuck to them
     assert "comma-separated" in expect_error(write(tmp_path, spaced, "s.txt"), 1).reason
+
+
+def test_up_axis_declarations_give_the_ground_plane():
+    from odoviz_server.model.parser_base import UP_AXES, Parser, ground_axes_for
+
+    assert [ground_axes_for(a) for a in UP_AXES] == [(1, 2), (1, 2), (0, 2), (0, 2), (0, 1), (0, 1)]
+    with pytest.raises(ConfError):
+        ground_axes_for("z-up")
+
+    class CameraFrame(TumParser):
+        name = "camera_frame_test"
+        up_axis = "-y"
+
+    assert CameraFrame.ground_axes == (0, 2) and TumParser.ground_axes == (0, 1)
+    assert CameraFrame.ground_plane_of(None) == "x-z (up -y)"
+    with pytest.raises(TypeError, match="contradict"):
+        type("Bad", (Parser,), {"up_axis": "+z", "ground_axes": (0, 2)})
+    # A parser that only states ground_axes keeps them, named without an up axis.
+    legacy = type("Legacy", (TumParser,), {"name": "legacy_test", "ground_axes": (0, 2)})
+    assert legacy.ground_axes_of(None) == (0, 2) and legacy.ground_plane_of(None) == "x-z"
+    assert TumParser.ground_axes_of({"up_axis": "-y"}) == (0, 2)
+
+
+def test_api_summary_has_lengths_and_repeat_count(tmp_path, registry):
+    from fastapi.testclient import TestClient
+
+    from odoviz_server.app import create_app
+    from odoviz_server.settings import Settings
+
+    data = tmp_path / "data"
+    write(data / "tum", GROUNDTRUTH, "groundtruth.txt")
+    write(data / "tum", RAMP, "orb_estimate.txt")
+    client = TestClient(create_app(Settings(data_root=data, state_dir=tmp_path / "state"), registry),
+                        raise_server_exceptions=False)
+    s = client.post("/api/trajectories", json={"path": "tum/groundtruth.txt"}).json()
+    assert s["poses"] == 9 and s["notes"][0].startswith("3 rows repeat")
+    s = client.post("/api/trajectories", json={"path": "tum/orb_estimate.txt", "parser": "tum",
+                                               "conf": {"up_axis": "-y"}}).json()
+    assert (s["path_length_3d_m"], s["path_length_ground_m"], s["ground_plane"]) == \
+        (pytest.approx(10.0), pytest.approx(10.0), "x-z (up -y)")
+    r = client.post("/api/trajectories", json={"path": "tum/groundtruth.txt", "conf": {"repeated_timestamps": "refuse"}})
+    assert r.status_code == 422 and "repeats" in r.json()["error"]["message"]

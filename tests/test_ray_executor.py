@@ -17,7 +17,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -96,6 +96,22 @@ def test_device_resources_and_settings() -> None:
     assert Settings(data_root=REPO).executor == "local"
     with pytest.raises(Exception, match="ODOVIZ_EXECUTOR"):
         settings_from_env({"ODOVIZ_EXECUTOR": "dask"})
+    from odoviz_server.plugins.htmap.job_kind import HTMapKind
+
+    htmap = HTMapKind()
+    assert htmap.resources_for(htmap.parse_params({})) == Resources(cpus=1) and HTMapKind.idempotent
+
+
+def test_torch_kinds_ask_for_a_gpu_by_their_device() -> None:
+    pytest.importorskip("torch")
+    from odoviz_server.plugins.training.descriptor_jobs import EmbedKind, TrainDescriptorKind
+
+    embed = EmbedKind()
+    assert embed.resources_for(embed.parse_params({"device": "cuda", "model_job": "0" * 32})).gpus == 1
+    assert embed.resources_for(embed.parse_params({"device": "cpu", "model_job": "0" * 32})).gpus == 0
+    train = TrainDescriptorKind()
+    assert train.resources_for(train.parse_params({})).gpu_if_available  # device auto
+    assert EmbedKind.idempotent and not TrainDescriptorKind.idempotent
 
 
 def test_local_records_say_where_they_ran(tmp_path: Path) -> None:
@@ -225,19 +241,27 @@ EMBED = {"device": "cpu", "every_m": 2.0, "batch_size": 4}
 
 
 @pytest.fixture(scope="module")
-def local_results(route: tuple[Path, list[str], Path], tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def local_results(route: tuple[Path, list[str], Path],
+                  tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[[], dict[str, Path]]]:
+    """The local executor's htmap and embed results; the jobs run while the cluster starts (the
+    fixture submits them, the returned function waits)."""
     from odoviz_server.plugins.htmap.job_kind import HTMapKind
     from odoviz_server.plugins.training.descriptor_jobs import EmbedKind
 
     root, paths, _ = route
-    runner = JobRunner(Settings(data_root=root, state_dir=tmp_path_factory.mktemp("local"), job_workers=1),
+    runner = JobRunner(Settings(data_root=root, state_dir=tmp_path_factory.mktemp("local"), job_workers=2),
                        [HTMapKind, EmbedKind], registry_factory=small_registry)
-    try:
-        htmap = _run(runner, "htmap", HTMAP, {"trajectory": paths[0]})
-        embed = _run(runner, "embed", EMBED, {"trajectory": paths[0], "model": "model.pt"})
-        return {"htmap": runner.result_dir(htmap.id), "embed": runner.result_dir(embed.id)}
-    finally:
-        runner.stop()
+    jobs = {"htmap": runner.submit("htmap", HTMAP, {"trajectory": paths[0]}).id,
+            "embed": runner.submit("embed", EMBED, {"trajectory": paths[0], "model": "model.pt"}).id}
+
+    def results() -> dict[str, Path]:
+        for job in jobs.values():
+            record = runner.wait(job, timeout=DEADLINE_S, poll_s=0.05)
+            assert record.status == "succeeded", (record.status, record.error, record.log_tail[-8:])
+        return {name: runner.result_dir(job) for name, job in jobs.items()}
+
+    yield results
+    runner.stop()
 
 
 #: Result files holding measured times (the only content that differs between two runs anywhere).
@@ -265,8 +289,8 @@ def _same_results(local: Path, ray_dir: Path) -> None:
             assert a.read_bytes() == b.read_bytes(), name
 
 
-def test_htmap_and_embed_on_the_cluster_equal_the_local_results(cluster: Cluster, route: Any,
-                                                                  local_results: dict[str, Path],
+def test_htmap_and_embed_on_the_cluster_equal_the_local_results(local_results: Callable[[], dict[str, Path]],
+                                                                  cluster: Cluster, route: Any,
                                                                   tmp_path: Path) -> None:
     from odoviz_server.plugins.htmap.job_kind import HTMapKind
     from odoviz_server.plugins.training.descriptor_jobs import EmbedKind
@@ -282,8 +306,12 @@ def test_htmap_and_embed_on_the_cluster_equal_the_local_results(cluster: Cluster
     for record in (htmap, embed):
         assert record.executor == "ray" and record.node, record
         assert record.progress == 1.0 and record.log_tail
-    _same_results(local_results["htmap"], runner.result_dir(htmap.id))
-    _same_results(local_results["embed"], runner.result_dir(embed.id))
+        # The describe step / the batches were spread: some chunks came back from cluster tasks.
+        spread = [line for line in record.log_tail if line.startswith("map_chunks: ")]
+        assert spread and " 0 from cluster tasks" not in spread[0], record.log_tail
+    local = local_results()
+    _same_results(local["htmap"], runner.result_dir(htmap.id))
+    _same_results(local["embed"], runner.result_dir(embed.id))
     assert json.loads((runner.result_dir(htmap.id) / "summary.json").read_text())["n_images"] >= 25
 
 

@@ -11,7 +11,7 @@ from fastapi import FastAPI
 from fastapi.responses import PlainTextResponse
 from fastapi.testclient import TestClient
 
-from odoviz_server.api.security import CSP_INLINE, CSP_STRICT, HostOriginMiddleware, security_headers
+from odoviz_server.api.security import CSP_DOCS, CSP_STRICT, CSP_VIEWER, HostOriginMiddleware, security_headers
 from odoviz_server.app import create_app
 from odoviz_server.settings import Settings
 
@@ -57,20 +57,24 @@ def test_the_strict_policy_allows_no_inline_or_foreign_script():
     assert not any(source.startswith("http") for sources in csp.values() for source in sources)
 
 
-def test_viewer_and_docs_get_the_inline_policy_and_nothing_else_does():
-    for path in ("/viewer", "/viewer/", "/docs", "/docs/oauth2-redirect", "/redoc"):
-        assert security_headers(path, "http")["Content-Security-Policy"] == CSP_INLINE, path
-    for path in ("/", "/viewerx", "/api/viewer", "/docsx", "/plugins/x/viewer/"):
+def test_viewer_and_docs_get_their_own_policies_and_nothing_else_does():
+    for path in ("/viewer", "/viewer/"):
+        assert security_headers(path, "http")["Content-Security-Policy"] == CSP_VIEWER, path
+    for path in ("/docs", "/docs/oauth2-redirect", "/redoc"):
+        assert security_headers(path, "http")["Content-Security-Policy"] == CSP_DOCS, path
+    for path in ("/", "/viewerx", "/api/viewer", "/docsx", "/plugins/x/viewer/", "/login"):
         assert security_headers(path, "http")["Content-Security-Policy"] == CSP_STRICT, path
-    inline = directives(CSP_INLINE)
-    assert inline["script-src"] == ["'self'", "'unsafe-inline'", "'wasm-unsafe-eval'"]
-    assert inline["frame-ancestors"] == ["'self'"]
+    assert directives(CSP_DOCS)["script-src"] == ["'self'", "'unsafe-inline'"]
+    viewer = directives(CSP_VIEWER)
+    assert viewer["script-src"] == ["'self'", "'unsafe-inline'", "'unsafe-eval'", "'wasm-unsafe-eval'"]
+    assert viewer["frame-ancestors"] == ["'self'"] and viewer["object-src"] == ["'none'"]
+    assert not any(s.startswith("http") for policy in (CSP_DOCS, CSP_VIEWER) for s in policy.split())
 
 
 def test_docs_page_is_served_with_the_inline_policy(app):
     with TestClient(app) as c:
         r = c.get("/docs")
-    assert r.status_code == 200 and r.headers["content-security-policy"] == CSP_INLINE
+    assert r.status_code == 200 and r.headers["content-security-policy"] == CSP_DOCS
 
 
 def test_hsts_only_over_tls(app):

@@ -74,7 +74,7 @@ def current_user(conn: HTTPConnection) -> User | None:
             state["auth_error"] = e.message
     state["user"] = None if identity is None else identity.user
     state["auth_via"] = None if identity is None else identity.via
-    return state["user"]  # type: ignore[no-any-return]
+    return state["user"]
 
 
 def auth_gate(conn: HTTPConnection) -> AuthGate:

@@ -5,7 +5,7 @@
 * request validation -> 422 ``{"error": "ValidationError", "message", "detail"}``;
 * Starlette's HTTPException (unknown route, wrong method) -> its status, ``{"error", "message"}``;
 * an OSError a client's path can cause (ENAMETOOLONG, ELOOP, EACCES, ENOENT, ...) -> the PathError
-  (403) or NotFoundError (404) it amounts to;
+  (403) or NotFoundError (404) it amounts to; a path with a lone surrogate -> PathError;
 * anything else -> 500 ``{"error": "InternalError"}`` without a traceback (it goes to the log), and
   the server goes on serving.
 
@@ -35,6 +35,7 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, _validation_error)  # type: ignore[arg-type]
     app.add_exception_handler(StarletteHTTPException, _http_error)  # type: ignore[arg-type]
     app.add_exception_handler(OSError, _os_error)  # type: ignore[arg-type]
+    app.add_exception_handler(UnicodeEncodeError, _unencodable_path)  # type: ignore[arg-type]
     app.add_exception_handler(Exception, _unexpected_error)
 
 
@@ -79,6 +80,14 @@ async def _os_error(request: Request, error: OSError) -> JSONResponse:
         name = name[:40] + "..." + name[-20:]
     typed = kind(f"{name!r}: {error.strerror or 'cannot be opened'}")
     return JSONResponse(error_body(typed, data_root), status_code=typed.http_status)
+
+
+async def _unencodable_path(request: Request, error: UnicodeEncodeError) -> JSONResponse:
+    """A lone surrogate (JSON's ``"\\ud800"``) reaching the file system: only client text holds those."""
+    if error.reason != "surrogates not allowed":
+        return await _unexpected_error(request, error)
+    typed = PathError("a path holds an unpaired UTF-16 surrogate, which no file name can hold")
+    return JSONResponse(typed.to_dict(), status_code=typed.http_status)
 
 
 async def _unexpected_error(request: Request, error: Exception) -> JSONResponse:

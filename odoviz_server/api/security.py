@@ -46,15 +46,20 @@ WILDCARD_BINDS = ("0.0.0.0", "::", "")
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS", "TRACE"})
 DEFAULT_PORTS = {"http": 80, "https": 443, "ws": 80, "wss": 443}
 
-#: Pages whose scripts are not ours to change: viser's single-file client (an inline loader that
-#: instantiates WebAssembly and inserts the app as an inline module) and Swagger UI / ReDoc.
-INLINE_SCRIPT_PREFIXES = ("/viewer", "/docs", "/redoc")
 _CSP_COMMON = ("default-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "
                "font-src 'self' data:; worker-src 'self' blob:; media-src 'self' data: blob:; object-src 'none'; "
                "base-uri 'self'; form-action 'self'; frame-ancestors 'self'")
-#: Our own pages (``/``, plugin pages): scripts only from files of this origin.
+#: Our own pages (``/``, the login page, plugin pages): scripts only from files of this origin.
 CSP_STRICT = f"{_CSP_COMMON}; script-src 'self'; connect-src 'self'"
-CSP_INLINE = f"{_CSP_COMMON}; script-src 'self' 'unsafe-inline' 'wasm-unsafe-eval'; connect-src 'self' data: blob:"
+#: Swagger UI / ReDoc (``/docs``, ``/redoc``): FastAPI's page starts them with an inline script.
+CSP_DOCS = f"{_CSP_COMMON}; script-src 'self' 'unsafe-inline'; connect-src 'self'"
+#: viser's single-file client (``/viewer``), not ours to change: an inline loader instantiates
+#: WebAssembly and inserts the app as an inline module, which evaluates strings as code (Chromium
+#: reports the 'unsafe-eval' violation and the GUI breaks without it). Still no foreign sources.
+CSP_VIEWER = (f"{_CSP_COMMON}; script-src 'self' 'unsafe-inline' 'unsafe-eval' 'wasm-unsafe-eval'; "
+              "connect-src 'self' data: blob:")
+#: Path prefix -> policy; everything else gets CSP_STRICT.
+CSP_BY_PREFIX = {"/viewer": CSP_VIEWER, "/docs": CSP_DOCS, "/redoc": CSP_DOCS}
 HSTS = "max-age=31536000"  # a year; only sent when the request came over TLS (scheme https)
 
 #: Rate-limited routes: Settings.rate_limits group -> (method, path pattern).
@@ -142,9 +147,10 @@ def same_origin(origin: tuple[str, str, int], host: tuple[str, int | None]) -> b
 
 def security_headers(path: str, scheme: str) -> dict[str, str]:
     """The headers every HTTP answer to ``path`` carries (a route's own values win)."""
-    inline = any(path == p or path.startswith(p + "/") for p in INLINE_SCRIPT_PREFIXES)
+    csp = next((policy for prefix, policy in CSP_BY_PREFIX.items()
+                if path == prefix or path.startswith(prefix + "/")), CSP_STRICT)
     headers = {"X-Content-Type-Options": "nosniff", "X-Frame-Options": "SAMEORIGIN",
-               "Referrer-Policy": "same-origin", "Content-Security-Policy": CSP_INLINE if inline else CSP_STRICT}
+               "Referrer-Policy": "same-origin", "Content-Security-Policy": csp}
     if scheme in ("https", "wss"):
         headers["Strict-Transport-Security"] = HSTS
     return headers

@@ -2,10 +2,14 @@
 algorithm, its parameters and the salt (``$argon2id$v=19$m=65536,t=3,p=4$<salt>$<hash>``).
 
 argon2-cffi's defaults are RFC 9106's second recommended profile (64 MiB, 3 passes, 4 lanes), about
-50 ms per hash on a laptop core: cheap for one login, expensive for guessing.
+50 ms per hash on a laptop core: cheap for one login, expensive for guessing. Each hash holds its
+64 MiB while it runs, so at most :data:`HASHES_AT_ONCE` run at a time in a process: a flood of login
+requests queues instead of taking gigabytes (the thread pool would otherwise run 40).
 """
 
 from __future__ import annotations
+
+import threading
 
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError, VerifyMismatchError
@@ -15,6 +19,8 @@ from odoviz_server.errors import ConfError
 MIN_PASSWORD_CHARS = 8
 MAX_PASSWORD_CHARS = 1024  # bounds the work one login request can ask for
 
+HASHES_AT_ONCE = 2
+_SLOTS = threading.BoundedSemaphore(HASHES_AT_ONCE)
 _HASHER = PasswordHasher()
 #: Verified against when the user name is unknown, so a wrong name costs as long as a wrong password.
 _DUMMY_HASH = _HASHER.hash("not a password of anyone")
@@ -29,7 +35,8 @@ def check_password_rules(password: str) -> None:
 def hash_password(password: str) -> str:
     """The argon2id encoded hash of ``password`` (a fresh random salt each call)."""
     check_password_rules(password)
-    return _HASHER.hash(password)
+    with _SLOTS:
+        return _HASHER.hash(password)
 
 
 def verify_password(encoded: str | None, password: str) -> bool:
@@ -38,7 +45,8 @@ def verify_password(encoded: str | None, password: str) -> bool:
     if len(password) > MAX_PASSWORD_CHARS:
         return False
     try:
-        return _HASHER.verify(encoded or _DUMMY_HASH, password) and encoded is not None
+        with _SLOTS:
+            return _HASHER.verify(encoded or _DUMMY_HASH, password) and encoded is not None
     except (VerifyMismatchError, VerificationError, InvalidHashError):
         return False
 

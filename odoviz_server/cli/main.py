@@ -19,8 +19,8 @@ from odoviz_server import __version__
 from odoviz_server.cli.common import (
     ProgressBar,
     make_store,
-    out_path,
     open_file,
+    out_path,
     registry_from_args,
     settings_from_args,
 )
@@ -124,7 +124,6 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from odoviz_server.app import create_app
-
     from odoviz_server.auth import mode_for_settings
 
     settings = settings_from_args(args, data_root=args.data)

@@ -280,8 +280,13 @@ class JobKind:
             raise ConfError(f"job kind {self.name!r}: {problems}") from None
 
     def resources_for(self, params: Any) -> Resources:
-        """The resources a job with these (parsed) parameters needs; :attr:`resources` unless a kind
-        overrides it (e.g. a GPU only for ``device: cuda``)."""
+        """The resources a job with these (parsed) parameters needs. By default :attr:`resources`;
+        for parameters with a ``device`` field (the PyTorch kinds' ``auto``/``cpu``/``cuda``) a GPU
+        as :meth:`Resources.for_device` says, so a cuda job waits for a GPU node. A kind may override it.
+        """
+        device = getattr(params, "device", None)
+        if isinstance(device, str) and self.resources.gpus == 0:
+            return Resources.for_device(device, self.resources.cpus, self.resources.memory_mb)
         return self.resources
 
     def params_schema(self) -> dict[str, Any]:

@@ -108,7 +108,8 @@ class JobActor:
                                         "root and state folder must be on a shared filesystem at the same path "
                                         "on every node (docs/cluster.md)")
         else:
-            env = replace(task.env, chunk_map=RayChunkMap(task.resources))
+            chunk_map = RayChunkMap(task.resources, lambda line: self._buffer.send(("log", line)))
+            env = replace(task.env, chunk_map=chunk_map)
             try:
                 closing = run_task(self._buffer, self._cancel, replace(task, env=env), {})
             except BaseException as e:  # e.g. output.txt not writable: still a closing message
@@ -147,8 +148,8 @@ class RayChunkMap:
     same either way and a busy cluster never stalls the job.
     """
 
-    def __init__(self, resources: Resources) -> None:
-        self.resources = resources
+    def __init__(self, resources: Resources, log: Callable[[str], None] = lambda line: None) -> None:
+        self.resources, self.log = resources, log
 
     def __call__(self, fn: Callable[[list[Any]], Any], items: Sequence[Any], chunk_size: int,
                  cancelled: Callable[[], bool] | None = None) -> Iterator[Any]:
@@ -157,7 +158,10 @@ class RayChunkMap:
         if len(chunks) <= 1 or slots == 0:
             yield from map_in_process(fn, items, chunk_size, cancelled)
             return
-        yield from _Ordered(fn, chunks, slots, self.resources, cancelled or (lambda: False)).results()
+        ordered = _Ordered(fn, chunks, slots, self.resources, cancelled or (lambda: False))
+        yield from ordered.results()
+        self.log(f"map_chunks: {len(chunks)} chunks, {ordered.remote_results} from cluster tasks "
+                 f"({slots} slot(s)), the rest in the job's own process")
 
     def _remote_slots(self) -> int:
         import ray
@@ -185,7 +189,7 @@ class _Ordered:
         self.next_new = 0  # the first chunk nobody took yet
         self.want = 0  # the chunk the consumer waits for
         self.stop = False
-        self.local_busy: int | None = None
+        self.remote_results = 0  # chunks whose result came from a Ray task (the rest: the local thread)
 
     def results(self) -> Iterator[Any]:
         import ray
@@ -216,7 +220,7 @@ class _Ordered:
                         continue
                     ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.1)
                     for ref in ready:
-                        self._put(pending.pop(ref), *_fetch(ray, ref))
+                        self._put(pending.pop(ref), *_fetch(ray, ref), remote=True)
                 if not ok:
                     raise value
                 yield value
@@ -238,10 +242,11 @@ class _Ordered:
             # Nothing new within the window: help with the oldest chunk still out (first result wins).
             return next((i for i in range(self.want, self.next_new) if i not in self.done), None)
 
-    def _put(self, index: int, ok: bool, value: Any) -> None:
+    def _put(self, index: int, ok: bool, value: Any, remote: bool = False) -> None:
         with self.cond:
             if index >= self.want and index not in self.done:
                 self.done[index] = (ok, value)
+                self.remote_results += remote
             self.cond.notify_all()
 
     def _local(self) -> None:

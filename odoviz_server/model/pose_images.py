@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 
 from odoviz_server.errors import ConfError, LimitError, NotFoundError, ParseError, PathError
-from odoviz_server.io.image_size import image_size
 from odoviz_server.io import pending
+from odoviz_server.io.image_size import image_size
 from odoviz_server.model.trajectory_store import LoadedTrajectory
 from odoviz_server.settings import DEFAULT_MAX_IMAGE_PIXELS
 

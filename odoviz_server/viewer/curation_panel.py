@@ -17,8 +17,8 @@ import numpy as np
 
 from odoviz_server.curation import pipelines as curation
 from odoviz_server.curation.exports import Traversal
-from odoviz_server.curation.text_exports import FORMATS, KIND_FORMATS, export_files
 from odoviz_server.curation.matching import Matches, MatchParams
+from odoviz_server.curation.text_exports import FORMATS, KIND_FORMATS, export_files
 from odoviz_server.errors import OdovizError
 from odoviz_server.viewer.extensions import PanelContext
 from odoviz_server.viewer.layers import TrajectoryLayer

@@ -17,8 +17,8 @@ from __future__ import annotations
 import contextlib
 import hmac
 import io
-import secrets
 import logging
+import secrets
 import threading
 from typing import TYPE_CHECKING, Any
 

@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from odoviz_server.jobs.job_refs import JobRef
-from odoviz_server.jobs.kinds import InputSpec, JobCancelled, JobKind, Reporter, Resources
+from odoviz_server.jobs.kinds import InputSpec, JobCancelled, JobKind, Reporter
 from odoviz_server.training import TRAIN_EXTRA
 from odoviz_server.training.embedders import MODEL_FILES
 from odoviz_server.training.params import EmbedParams, TrainDescriptorParams
@@ -35,11 +35,6 @@ class TrainDescriptorKind(JobKind):
         *_other_inputs(),
         InputSpec("weights", "backbone weights (.pt/.pth state dict) to start from", required=False, type="file"),
     )
-
-    # Not idempotent: it checkpoints beside its work folder (resume), so a rerun is not from scratch.
-    def resources_for(self, params: TrainDescriptorParams) -> Resources:
-        """A GPU for ``device`` cuda, one when the cluster has any for auto (docs/cluster.md)."""
-        return Resources.for_device(str(params.device))
 
     def run(self, params: TrainDescriptorParams, inputs: dict[str, Path], workdir: Path,
             reporter: Reporter) -> dict[str, Any]:
@@ -71,11 +66,7 @@ class EmbedKind(JobKind):
                   "result), instead of model_job", required=False, type="file"),
     )
     job_refs = (JobRef("model_job", MODEL_FILES),)
-    idempotent = True  # a rerun from an empty work folder writes the same descriptors.npz
-
-    def resources_for(self, params: EmbedParams) -> Resources:
-        """A GPU for ``device`` cuda, one when the cluster has any for auto (docs/cluster.md)."""
-        return Resources.for_device(str(params.device))
+    idempotent = True  # a rerun from an empty work folder writes the same descriptors.npz (docs/cluster.md)
 
     def run(self, params: EmbedParams, inputs: dict[str, Path], workdir: Path,
             reporter: Reporter) -> dict[str, Any]:

@@ -4,9 +4,15 @@ review page and the API docs load and run."""
 
 from __future__ import annotations
 
+import os
+import socket
+import subprocess
+import sys
+import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import httpx
 import pytest
 
 pytestmark = pytest.mark.browser
@@ -17,10 +23,38 @@ document.addEventListener('securitypolicyviolation',
   e => window.__csp.push(`${e.violatedDirective} ${e.blockedURI}`));"""
 
 
+@pytest.fixture(scope="module")
+def base_url(tmp_path_factory: pytest.TempPathFactory, browser: Any) -> Iterator[str]:
+    """``http://127.0.0.1:<port>`` of `odoviz serve` on a one-file data root (no demo: quick)."""
+    root = tmp_path_factory.mktemp("csp") / "data"
+    (root / "kitti" / "poses").mkdir(parents=True)
+    (root / "kitti" / "poses" / "00.txt").write_text("".join(f"1 0 0 {i} 0 1 0 0 0 0 1 0\n" for i in range(5)))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    env = {**os.environ, "ODOVIZ_TILES": "off", "ODOVIZ_STATE_DIR": str(root.parent / "state")}
+    proc = subprocess.Popen([sys.executable, "-m", "odoviz_server.cli", "serve", "--data", str(root),
+                             "--port", str(port)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            assert proc.poll() is None, "odoviz serve exited"
+            try:
+                httpx.get(f"{base}/api/parsers", timeout=1.0)
+                break
+            except httpx.TransportError:
+                assert time.monotonic() < deadline, "odoviz serve did not start within 60 s"
+                time.sleep(0.1)
+        yield base
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
 @pytest.fixture()
-def open_page(browser: Any, viewer_url: str) -> Iterator[Callable[[str], tuple[Any, list[str]]]]:
-    """Opens ``path`` of the demo server in a new context: (page, console lines about CSP)."""
-    base = viewer_url.removesuffix("/viewer/")
+def open_page(browser: Any, base_url: str) -> Iterator[Callable[[str], tuple[Any, list[str]]]]:
+    """Opens ``path`` of the server in a new context: (page, console lines about CSP)."""
     contexts: list[Any] = []
 
     def opener(path: str) -> tuple[Any, list[str]]:
@@ -31,7 +65,9 @@ def open_page(browser: Any, viewer_url: str) -> Iterator[Callable[[str], tuple[A
         page.add_init_script(RECORD)
         console: list[str] = []
         page.on("console", lambda m: console.append(m.text) if "Content Security Policy" in m.text else None)
-        response = page.goto(base + path)
+        page.on("console", lambda m: print("CONSOLE", m.text[:200]))
+        page.on("pageerror", lambda e: print("PAGEERROR", str(e)[:300]))
+        response = page.goto(base_url + path)
         assert response is not None and "content-security-policy" in response.headers
         return page, console
 
