@@ -38,7 +38,7 @@ LIMIT_ENV_NAMES = {"max_body_bytes": "ODOVIZ_MAX_BODY_BYTES", "max_image_pixels"
 ENV_NAMES.update(LIMIT_ENV_NAMES)
 DEFAULT_MAX_BODY_BYTES = 16 << 20  # request bodies are small JSON; a few MiB of indices at most
 DEFAULT_MAX_IMAGE_PIXELS = 50_000_000  # 50 MP: ~150 MB as decoded RGB; cameras of the datasets are ~1-12 MP
-DEFAULT_MAX_PARSER_INPUT_BYTES = 256 << 20  # parsers peak at several times their input in memory
+DEFAULT_MAX_PARSER_INPUT_BYTES = 128 << 20  # parsers peak at up to ~9x their input in memory
 DEFAULT_MEMORY_TRAJECTORY_BYTES = 512 << 20
 DEFAULT_MAX_QUEUED_JOBS = 32
 DEFAULT_MAX_JOB_PARAMS_BYTES = 64 << 10

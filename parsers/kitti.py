@@ -107,9 +107,9 @@ class KittiParser(Parser):
         or ``index × period`` with a note."""
         if named:
             times_file: Path | None = path.parent / named
-            if not self.files.is_file(times_file):
+            if not self.files.is_file(path.parent / named):
                 raise NotFoundError(f"{path.name}: conf times_file {named!r}: no such file beside it "
-                                    f"({self.files.shown(times_file)})")
+                                    f"({self.files.shown(path.parent / named)})")
         else:
             times_file = find_times_file(path, self.files)
         if times_file is None:

@@ -9,13 +9,12 @@ map and for GPS-based matching.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from pathlib import Path
-from typing import Any
-
 import dataclasses
 import math
+from collections.abc import Mapping
 from functools import lru_cache
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyproj
@@ -106,7 +105,8 @@ def utm_positions(t: Trajectory, record_us: np.ndarray, first_lat_lon: tuple[flo
         rows = t.indices
         east, north, up = easting[rows], northing[rows], -down[rows]
     else:
-        b = bracket(record_us, t.timestamps_us)
+        query_us = t.timestamps_us if t.timestamps_us is not None else np.round(t.timestamps_s * 1e6).astype(np.int64)
+        b = bracket(record_us, query_us)
         east, north, up = lerp(easting, b), lerp(northing, b), -lerp(down, b)
     positions = np.column_stack([east - e0, north - n0, up - up0])
     frame = t.meta.frame.replace(

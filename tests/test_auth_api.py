@@ -214,3 +214,16 @@ def test_request_state_user_is_what_other_middleware_reads(root: Path, state: Pa
     with TestClient(app) as c:
         log_in(c, ANN)
         assert c.get("/api/test-whoami").json() == {"state": "ann", "func": "ann", "via": "session"}
+
+
+def test_the_schema_documents_401_in_password_mode(client: TestClient, root: Path, state: Path) -> None:
+    store = UserStore(users_path(state))
+    headers = {"Authorization": f"Bearer {store.create_token('bob')[1]}"}
+    store.close()
+    paths = client.get("/openapi.json", headers=headers).json()["paths"]
+    assert "401" in paths["/api/files/{path}"]["get"]["responses"]
+    assert "401" in paths["/api/jobs/{job_id}/cancel"]["post"]["responses"]
+    assert "403" in paths["/api/jobs/{job_id}/cancel"]["post"]["responses"]
+    assert "401" in paths["/api/auth/login"]["post"]["responses"]  # its own: wrong password
+    with TestClient(create_app(Settings(data_root=root, state_dir=state))) as c:  # auth none: never 401
+        assert "401" not in c.get("/openapi.json").json()["paths"]["/api/files/{path}"]["get"]["responses"]

@@ -149,3 +149,32 @@ def test_the_gate_prefers_the_token_and_refuses_a_bad_one(store: UserStore) -> N
     assert AuthGate("none").identify(f"Bearer {token}", sid) is None
     assert gate.is_tls("https", None, None) and not gate.is_tls("http", "10.0.0.2", "https")
     assert gate.is_tls("http", "10.0.0.1", "https, http") and not gate.is_tls("http", "10.0.0.1", "http")
+
+
+def test_at_most_two_hashes_run_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each argon2 hash holds 64 MiB: a burst of logins must queue, not run all at once."""
+    import threading
+    import time
+
+    from odoviz_server.auth import passwords
+
+    active, peak, lock = [0], [0], threading.Lock()
+
+    class Slow:
+        def verify(self, encoded: str, password: str) -> bool:
+            with lock:
+                active[0] += 1
+                peak[0] = max(peak[0], active[0])
+            time.sleep(0.05)  # long enough for the other threads to pile up behind the gate
+            with lock:
+                active[0] -= 1
+            return True
+
+    monkeypatch.setattr(passwords, "_HASHER", Slow())
+    threads = [threading.Thread(target=passwords.verify_password, args=("$argon2id$x", "password1"))
+               for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert 1 <= peak[0] <= passwords.HASHES_AT_ONCE == 2

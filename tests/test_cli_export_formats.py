@@ -8,13 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from evo.tools import file_interface as evo_io  # a test dependency: evo reads what we write
 
 from odoviz_server.cli.main import main
 from odoviz_server.curation.exports import read_export
 from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.registry import build_registry
-
-evo_io = pytest.importorskip("evo.tools.file_interface", reason="evo is a test dependency (pip install -e .[test])")
 
 KITTI = "kitti_odometry/KITTI_00_gt.txt"
 DAY = "oxford_robotcar/2014-12-02-15-30-08/gps/ins.csv"

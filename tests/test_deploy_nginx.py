@@ -197,3 +197,53 @@ def test_the_viewer_page_and_its_websocket_through_the_proxy(proxied):
     with pytest.raises(websockets.InvalidStatus) as refused:
         asyncio.run(first_message("https://evil.example"))
     assert refused.value.response.status_code == 403
+
+
+# -- the systemd unit ---------------------------------------------------------------------------------
+
+UNIT = REPO / "deploy" / "odoviz.service"
+
+
+def unit_entries() -> dict[str, list[str]]:
+    """``Section.Key`` -> its values in file order (Environment= repeats)."""
+    entries: dict[str, list[str]] = {}
+    section = ""
+    for line in UNIT.read_text().splitlines():
+        line = line.strip()
+        if line.startswith("[") and line.endswith("]"):
+            section = line[1:-1]
+        elif line and not line.startswith("#"):
+            key, _, value = line.partition("=")
+            entries.setdefault(f"{section}.{key}", []).append(value)
+    return entries
+
+
+def test_the_unit_runs_serve_on_loopback_with_settings_the_server_knows():
+    from odoviz_server.cli.main import build_parser
+    from odoviz_server.settings import ENV_NAMES, settings_from_env
+
+    entries = unit_entries()
+    command = entries["Service.ExecStart"][0].split()
+    assert command[0].endswith("/odoviz") and command[1] == "serve"
+    args = build_parser().parse_args(command[1:])
+    assert args.host == "127.0.0.1" and args.auth == "password"  # nginx is the one way in, users log in
+    env = dict(item.split("=", 1) for item in entries["Service.Environment"])
+    assert set(env) <= set(ENV_NAMES.values()), "an Environment= variable the server does not read"
+    settings = settings_from_env(env, data_root=REPO, host=args.host, port=args.port)  # valid values
+    assert settings.allowed_hosts == ["odoviz.example.org"]
+    # The server may write its state folder and only read the data root.
+    assert entries["Service.ReadWritePaths"] == [env["ODOVIZ_STATE_DIR"]]
+    assert entries["Service.ReadOnlyPaths"] == [str(args.data)]
+    assert entries["Service.ProtectSystem"] == ["strict"]
+    assert entries["Service.KillMode"] == ["mixed"]  # SIGTERM to the server first: it marks jobs interrupted
+
+
+def test_systemd_accepts_the_unit(tmp_path):
+    analyze, odoviz = shutil.which("systemd-analyze"), shutil.which("odoviz")
+    if analyze is None or odoviz is None:
+        pytest.skip("systemd-analyze or the odoviz script is not installed here")
+    unit = tmp_path / "odoviz.service"
+    unit.write_text(UNIT.read_text().replace("/opt/odoviz/venv/bin/odoviz", odoviz))
+    checked = subprocess.run([analyze, "verify", str(unit)], capture_output=True, text=True)
+    problems = [line for line in checked.stderr.splitlines() if "odoviz.service" in line]
+    assert checked.returncode == 0 and problems == [], checked.stderr

@@ -12,9 +12,9 @@ from hypothesis import strategies as st
 
 from odoviz_server.errors import ConfError, NotFoundError, ParseError
 from odoviz_server.model.geo import haversine_m, lla_to_enu, lla_to_utm
-from odoviz_server.model.summary import summarize
 from odoviz_server.model.parser_base import Offsets
 from odoviz_server.model.rotations import euler_zyx_to_wxyz
+from odoviz_server.model.summary import summarize
 from odoviz_server.parsers import _robotcar
 from odoviz_server.parsers.robotcar_ins import COLUMNS
 from odoviz_server.registry import Registry

@@ -243,6 +243,7 @@ def test_api_summary_has_lengths_and_repeat_count(tmp_path, registry):
     from odoviz_server.settings import Settings
 
     data = tmp_path / "data"
+    (data / "tum").mkdir(parents=True)
     write(data / "tum", GROUNDTRUTH, "groundtruth.txt")
     write(data / "tum", RAMP, "orb_estimate.txt")
     client = TestClient(create_app(Settings(data_root=data, state_dir=tmp_path / "state"), registry),
@@ -254,4 +255,4 @@ def test_api_summary_has_lengths_and_repeat_count(tmp_path, registry):
     assert (s["path_length_3d_m"], s["path_length_ground_m"], s["ground_plane"]) == \
         (pytest.approx(10.0), pytest.approx(10.0), "x-z (up -y)")
     r = client.post("/api/trajectories", json={"path": "tum/groundtruth.txt", "conf": {"repeated_timestamps": "refuse"}})
-    assert r.status_code == 422 and "repeats" in r.json()["error"]["message"]
+    assert r.status_code == 422 and r.json()["error"] == "ParseError" and "repeats" in str(r.json())

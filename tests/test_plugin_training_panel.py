@@ -156,6 +156,20 @@ def test_train_then_embed_from_the_folder(session: Session, app: tuple[TestClien
     summary = client.get(f"/api/jobs/{embed_id}").json()["summary"]
     assert summary["count"] == len(layer.sampled) and summary["model_source"] == "descriptor_model"
 
+    # The review's descriptor form (b) reads the embed job's result, on the trajectory it embedded.
+    api = "/api/plugins/retrieval_review/reviews"
+    assert f"query `job:{embed_id}`" in panel.links.content
+    review = client.post(api, json={"query": f"job:{embed_id}", "database": f"job:{embed_id}", "k": 3,
+                                    "trajectory": paths[0]})
+    assert review.status_code == 200, review.text
+    assert review.json()["num_queries"] == summary["count"] and review.json()["has_positions"]
+    rows = client.get(f"{api}/{review.json()['id']}", params={"k": 3}).json()["rows"]
+    assert rows[0]["src"].startswith("kitti/sequences/00/")  # image paths read against the data root
+    wrong = client.post(api, json={"query": f"job:{job_id}", "database": f"job:{embed_id}"})
+    assert wrong.status_code == 422 and "embed jobs" in wrong.json()["message"]
+    missing = client.post(api, json={"query": "job:" + "0" * 32, "database": f"job:{embed_id}"})
+    assert missing.status_code == 404
+
     # HTMap's Run folder maps the active trajectory with that embed job's descriptors.
     htmap: Any = session.plugin_panels["htmap"]
     run = htmap.run

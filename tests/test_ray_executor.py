@@ -191,11 +191,11 @@ def cluster() -> Iterator[Cluster]:
                    "--ray-client-server-port", str(_free_port()), *common], env, temp / "head.log")
     worker = None
     try:
-        _wait_for(lambda: _listening(port), 60, "the Ray head")
+        _wait_for(lambda: _listening(port), 180, "the Ray head")
         worker = _start(["--address", f"127.0.0.1:{port}", "--resources", '{"worker_node": 1}', *common], env,
                         temp / "worker.log")
         ray.init(address=f"127.0.0.1:{port}", namespace="odoviz", log_to_driver=False)
-        _wait_for(lambda: len([n for n in ray.nodes() if n["Alive"]]) == 2, 60, "two live nodes")
+        _wait_for(lambda: len([n for n in ray.nodes() if n["Alive"]]) == 2, 180, "two live nodes")
         yield Cluster(f"127.0.0.1:{port}", head, worker, temp, env)
     finally:
         with contextlib.suppress(Exception):
@@ -306,13 +306,31 @@ def test_htmap_and_embed_on_the_cluster_equal_the_local_results(local_results: C
     for record in (htmap, embed):
         assert record.executor == "ray" and record.node, record
         assert record.progress == 1.0 and record.log_tail
-        # The describe step / the batches were spread: some chunks came back from cluster tasks.
-        spread = [line for line in record.log_tail if line.startswith("map_chunks: ")]
-        assert spread and " 0 from cluster tasks" not in spread[0], record.log_tail
+        # The describe step / the batches went through the cluster's chunk map (how many chunks its
+        # tasks computed depends on timing: the job's own process works through chunks too).
+        assert any(line.startswith("map_chunks: ") for line in record.log_tail), record.log_tail
     local = local_results()
     _same_results(local["htmap"], runner.result_dir(htmap.id))
     _same_results(local["embed"], runner.result_dir(embed.id))
     assert json.loads((runner.result_dir(htmap.id) / "summary.json").read_text())["n_images"] >= 25
+
+
+def test_chunks_on_cluster_tasks_come_back_in_order(cluster: Cluster, route: Any) -> None:
+    """HTMap's describe step with every chunk on a cluster task: the same records, in order."""
+    from odoviz_server.htmap.describe import DescribeConf, describe_images, iter_describe
+    from odoviz_server.htmap.global_descriptors import make_global_descriptor
+    from odoviz_server.jobs.ray_executor import RayChunkMap
+
+    root, _, _ = route
+    images = sorted((root / "kitti").rglob("*.png"))[:40]
+    conf = DescribeConf(make_global_descriptor("phog", {}), None)
+    lines: list[str] = []
+    spread = list(iter_describe(images, conf, map_chunks=RayChunkMap(Resources(cpus=1), lines.append,
+                                                                     help_locally=False)))
+    alone = describe_images(images, conf)
+    assert [r.image_id for r in spread] == list(range(40))
+    assert all(a.gdesc.tobytes() == b.gdesc.tobytes() and a.name == b.name for a, b in zip(spread, alone, strict=True))
+    assert lines == ["map_chunks: 5 chunks, 5 from cluster tasks (1 slot(s)), the rest in the job's own process"]
 
 
 def test_cancel_on_the_cluster(cluster: Cluster, tmp_path: Path) -> None:

@@ -172,7 +172,8 @@ def test_export_format_choice_sends_tum_kitti_and_csv(layers: list[TrajectoryLay
                                                       tmp_path: Path) -> None:
     """"Export format" beside the downloads: TUM and KITTI (poses + times) files evo reads, CSV, and a
     clear status for location classes, which are not poses."""
-    evo_io = pytest.importorskip("evo.tools.file_interface")
+    from evo.tools import file_interface as evo_io  # a test dependency
+
     gui, downloads = Fake(), []
     panel = curation_panel(gui, Fake(), lambda: layers, lambda name, data: downloads.append((name, data)),
                            shared_data)

@@ -146,7 +146,29 @@ def install_auth(app: FastAPI, settings: Settings) -> AuthGate:
         app.state.on_shutdown.append(store.close)
     app.include_router(router)
     app.add_middleware(AuthMiddleware)
+    if mode == "password":
+        _document_401(app)
     return gate
+
+
+def _document_401(app: FastAPI) -> None:
+    """Every operation but the public ones may answer 401 in password mode: say so in the schema
+    (clients generated from it, and schema-driven tests, expect only documented statuses)."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = build()
+            for path, operations in schema.get("paths", {}).items():
+                if path in PUBLIC_PATHS:
+                    continue
+                for operation in operations.values():
+                    operation.setdefault("responses", {}).setdefault(
+                        "401", {"description": "not logged in: no valid session cookie or bearer token (docs/auth.md)"})
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 # -- routes -------------------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import errno
 import logging
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -37,6 +38,48 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(OSError, _os_error)  # type: ignore[arg-type]
     app.add_exception_handler(UnicodeEncodeError, _unencodable_path)  # type: ignore[arg-type]
     app.add_exception_handler(Exception, _unexpected_error)
+    document_errors(app)
+
+
+#: The typed-error answers any operation may give, documented on every one in the OpenAPI schema
+#: (schemathesis checks that no answer has an undocumented status; docs/limits.md). 401 is the
+#: accounts layer's to document (password mode only, api/auth_routes.py).
+COMMON_ERRORS = {
+    "400": "a malformed request (e.g. a Host header this server does not serve)",
+    "403": "a path leaving the data root, another user's job, a refused Origin",
+    "404": "no such file, folder, trajectory, job or route",
+    "413": "over a limit: request body, image pixels, parser input, job params (docs/limits.md)",
+    "422": "invalid parameters, body or file content (named in the message)",
+    "429": "rate limit or job queue full (docs/limits.md)",
+}
+#: Statuses of a few route families only: job states and auth modes (409), a missing extra (501).
+PREFIX_ERRORS = {"/api/jobs": {"409": "the job is not in a state that allows this",
+                               "501": "the kind needs an optional extra that is not installed"},
+                 "/api/auth": {"409": "not possible in this auth mode"}}
+ERROR_SCHEMA = {"type": "object", "required": ["error", "message"],
+                "properties": {"error": {"type": "string"}, "message": {"type": "string"}}}
+
+
+def document_errors(app: FastAPI) -> None:
+    """Add :data:`COMMON_ERRORS` (and :data:`PREFIX_ERRORS`) to every operation of ``app``'s
+    OpenAPI schema, with the ``{"error", "message"}`` body; a route's own description wins."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = build()
+        schema.setdefault("components", {}).setdefault("schemas", {})["Error"] = ERROR_SCHEMA
+        body = {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}
+        for path, operations in schema.get("paths", {}).items():
+            extra = {k: v for prefix, codes in PREFIX_ERRORS.items() if path.startswith(prefix) for k, v in codes.items()}
+            for operation in operations.values():
+                responses = operation.setdefault("responses", {})
+                for code, text in {**COMMON_ERRORS, **extra}.items():
+                    responses.setdefault(code, {"description": text, "content": body})
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 async def _odoviz_error(request: Request, error: OdovizError) -> JSONResponse:

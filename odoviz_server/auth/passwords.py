@@ -10,6 +10,7 @@ requests queues instead of taking gigabytes (the thread pool would otherwise run
 from __future__ import annotations
 
 import threading
+from functools import cache
 
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError, VerifyMismatchError
@@ -22,8 +23,13 @@ MAX_PASSWORD_CHARS = 1024  # bounds the work one login request can ask for
 HASHES_AT_ONCE = 2
 _SLOTS = threading.BoundedSemaphore(HASHES_AT_ONCE)
 _HASHER = PasswordHasher()
-#: Verified against when the user name is unknown, so a wrong name costs as long as a wrong password.
-_DUMMY_HASH = _HASHER.hash("not a password of anyone")
+
+
+@cache
+def _dummy_hash() -> str:
+    """Verified against when the user name is unknown, so a wrong name costs as long as a wrong
+    password (made on first use: importing this module stays cheap)."""
+    return _HASHER.hash("not a password of anyone")
 
 
 def check_password_rules(password: str) -> None:
@@ -46,7 +52,7 @@ def verify_password(encoded: str | None, password: str) -> bool:
         return False
     try:
         with _SLOTS:
-            return _HASHER.verify(encoded or _DUMMY_HASH, password) and encoded is not None
+            return _HASHER.verify(encoded or _dummy_hash(), password) and encoded is not None
     except (VerifyMismatchError, VerificationError, InvalidHashError):
         return False
 

@@ -26,7 +26,7 @@ import io
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -37,7 +37,6 @@ from odoviz_server.io.atomic import write_atomic
 from odoviz_server.model.rotations import quat_multiply, wxyz_to_matrix
 from odoviz_server.model.trajectory import Trajectory
 
-Format = Literal["json", "tum", "kitti", "csv"]
 FORMATS: tuple[str, ...] = ("json", "tum", "kitti", "csv")
 #: Formats each record kind can be written in (location classes are not poses: no TUM or KITTI).
 KIND_FORMATS = {"sampled_poses": FORMATS, "correspondences": FORMATS, "location_classes": ("json", "csv")}

@@ -1,5 +1,5 @@
 """Jobs as inputs of jobs: a parameter naming an earlier job whose result file a job reads
-(docs/jobs.md, "A job's result as another job's input"), e.g. ``embed``'s ``model_job`` (a
+(docs/training.md, "A job's result as another job's input"), e.g. ``embed``'s ``model_job`` (a
 ``train_descriptor`` or ``train_vae`` job) and ``htmap``'s ``descriptors_job`` (an ``embed`` job).
 
 A kind declares them in :attr:`JobKind.job_refs`. The runner checks every reference at submission,

@@ -145,20 +145,28 @@ class RayChunkMap:
     while a thread of the job's actor works through chunks too (it holds its node's CPUs anyway).
     Results come back in chunk order. When no remote task runs (a full cluster), the thread also
     computes chunks already handed out, the first result winning: ``fn`` is pure, so the output is the
-    same either way and a busy cluster never stalls the job.
+    same either way and a busy cluster never stalls the job (two jobs holding a 2-CPU cluster's CPUs
+    while waiting for their chunk tasks would otherwise wait for each other forever).
+
+    Args:
+        resources: each chunk task's request (the job's own).
+        log: receives one line per map (how many chunks cluster tasks computed).
+        help_locally: whether the calling process computes chunks too (the job's actor: yes; False
+            leaves every chunk to cluster tasks, at least one in flight).
     """
 
-    def __init__(self, resources: Resources, log: Callable[[str], None] = lambda line: None) -> None:
-        self.resources, self.log = resources, log
+    def __init__(self, resources: Resources, log: Callable[[str], None] = lambda line: None,
+                 help_locally: bool = True) -> None:
+        self.resources, self.log, self.help_locally = resources, log, help_locally
 
     def __call__(self, fn: Callable[[list[Any]], Any], items: Sequence[Any], chunk_size: int,
                  cancelled: Callable[[], bool] | None = None) -> Iterator[Any]:
         chunks = [list(items[lo:lo + chunk_size]) for lo in range(0, len(items), max(chunk_size, 1))]
-        slots = self._remote_slots()
-        if len(chunks) <= 1 or slots == 0:
+        slots = self._remote_slots() if self.help_locally else max(self._remote_slots(), 1)
+        if self.help_locally and (len(chunks) <= 1 or slots == 0):
             yield from map_in_process(fn, items, chunk_size, cancelled)
             return
-        ordered = _Ordered(fn, chunks, slots, self.resources, cancelled or (lambda: False))
+        ordered = _Ordered(fn, chunks, slots, self.resources, cancelled or (lambda: False), self.help_locally)
         yield from ordered.results()
         self.log(f"map_chunks: {len(chunks)} chunks, {ordered.remote_results} from cluster tasks "
                  f"({slots} slot(s)), the rest in the job's own process")
@@ -178,10 +186,10 @@ class _Ordered:
     """One ordered map: remote tasks plus the local thread, a bounded window ahead of the consumer."""
 
     def __init__(self, fn: Callable[[list[Any]], Any], chunks: list[list[Any]], slots: int, resources: Resources,
-                 cancelled: Callable[[], bool]) -> None:
+                 cancelled: Callable[[], bool], local: bool) -> None:
         import ray
 
-        self.fn, self.chunks, self.slots, self.cancelled = fn, chunks, slots, cancelled
+        self.fn, self.chunks, self.slots, self.cancelled, self.local = fn, chunks, slots, cancelled, local
         self.window = 2 * (slots + 1)
         self.remote = ray.remote(_call_chunk).options(num_cpus=resources.cpus, num_gpus=resources.gpus)
         self.cond = threading.Condition()
@@ -194,8 +202,8 @@ class _Ordered:
     def results(self) -> Iterator[Any]:
         import ray
 
-        worker = threading.Thread(target=self._local, daemon=True)
-        worker.start()
+        if self.local:
+            threading.Thread(target=self._local, daemon=True).start()
         pending: dict[Any, int] = {}
         try:
             for want in range(len(self.chunks)):
@@ -326,8 +334,9 @@ class RayExecutor:
                 except Exception as e:  # ConnectionError, RuntimeError: no cluster at that address
                     raise ClusterUnavailableError(f"Ray cluster {self.address!r} unreachable: {e}") from None
             else:
-                gcs = ray.get_runtime_context().gcs_address
-                _probe(gcs)  # connected earlier: is the head still there? (fails fast, not after minutes)
+                gcs = getattr(ray.get_runtime_context(), "gcs_address", None)  # None with Ray Client
+                if gcs:
+                    _probe(gcs)  # connected earlier: is the head still there? (fails fast, not after minutes)
             if self._actor_class is None:
                 self._actor_class = ray.remote(JobActor)
         return ray

@@ -3,8 +3,8 @@
 The viewer's Data folder and the data-root page (``/``, through ``GET /api/found``) offer these
 instead of every file: a user meets ``README.txt`` or ``demo.json`` nowhere a trajectory is expected.
 Recognising a file is the registry's detection (each parser's content sniffer plus path keywords,
-on the head of the file), so a new parser plugin's files are found with no change here. Image files
-are never trajectories and are skipped unread; symlinks leading out of the data root and hidden
+on the head of the file), so a new parser plugin's files are found with no change here. Images (and
+the binary files that come in thousands beside them, :data:`SKIPPED_SUFFIXES`) are skipped unread; symlinks leading out of the data root and hidden
 entries are left out; the walk is bounded in depth and in entries visited, so a folder of 100,000
 images costs one directory listing and no reads.
 """
@@ -20,13 +20,16 @@ from odoviz_server.errors import NotFoundError, OdovizError
 from odoviz_server.model.trajectory_store import ParserLookup
 from odoviz_server.paths import resolve_in_root
 
-#: Suffixes that are never trajectories (not even read).
-IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp"})
+#: Suffixes that are never trajectories (not even read): images, and the binary files that sit
+#: beside them in thousands (lidar scans, arrays, archives, videos).
+SKIPPED_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp",
+                            ".bin", ".npy", ".npz", ".pcd", ".ply", ".mat", ".zip", ".gz", ".tar", ".mp4",
+                            ".avi", ".mkv", ".h5", ".pt", ".pth"})
 #: Folder levels below the one asked for that are walked.
 MAX_DEPTH = 6
 #: Folders and non-image files looked at in one walk at most (image files cost only their listing
 #: and count towards :data:`MAX_LISTED`); past either the answer says ``truncated``.
-MAX_VISITED = 5_000
+MAX_VISITED = 2_000
 MAX_LISTED = 500_000
 #: Trajectories reported at most.
 MAX_FOUND = 500
@@ -95,7 +98,7 @@ def find_trajectories(root: Path, folder: str, lookup: ParserLookup, *, recursiv
         subfolders = []
         listed += len(entries)
         for entry in entries:
-            if PurePosixPath(entry.name).suffix.lower() in IMAGE_SUFFIXES or entry.name.startswith("."):
+            if PurePosixPath(entry.name).suffix.lower() in SKIPPED_SUFFIXES or entry.name.startswith("."):
                 continue
             visited += 1
             if visited > MAX_VISITED or listed > MAX_LISTED or len(found) >= MAX_FOUND:

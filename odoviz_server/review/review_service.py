@@ -303,19 +303,24 @@ class Review:
     seconds: float
 
 
-def read_side(root: Path, path: Path, trajectory: LoadedTrajectory | None, poses_key: str = "poses") -> Side:
+def read_side(root: Path, path: Path, trajectory: LoadedTrajectory | None, poses_key: str = "poses",
+              files: ConfinedFiles | None = None) -> Side:
     """Descriptors of one side with their image paths and positions.
 
     With ``trajectory``, the npz must hold ``poses_key``: (N,) int pose positions in it; positions then
     come from the trajectory's ``positions_xyz_m``. Without, from the npz's ``positions`` (if any).
 
+    Args:
+        files: the opener of a file outside the data root (a job's result folder), whose image paths
+            are then read relative to the data root only; None: the data root's.
     Raises:
-        PathError: ``path`` leads outside the data root ``root`` (it is read through its opener).
+        PathError: ``path`` leads outside the data root ``root`` (or ``files``' folder).
         ParseError: from :func:`load_descriptors`, or a missing / malformed / out-of-range poses array.
     """
-    files = ConfinedFiles(root)
+    base = path.parent if files is None else None
+    files = ConfinedFiles(root) if files is None else files
     d = load_descriptors(path, files=files)
-    srcs = tuple(resolve_image(root, path.parent, p) for p in d.paths) if d.paths is not None else None
+    srcs = tuple(resolve_image(root, base, p) for p in d.paths) if d.paths is not None else None
     if trajectory is None:
         return Side(d, srcs, d.positions)
     poses = _poses(path, poses_key, len(d.descriptors), len(trajectory.trajectory), files)

@@ -24,11 +24,9 @@ from odoviz_server.curation import pipelines as curation
 from odoviz_server.curation.exports import Traversal, export_path, write_export
 from odoviz_server.errors import ConfError
 from odoviz_server.io.atomic import atomic_file
-from odoviz_server.jobs.job_refs import first_result_file
 from odoviz_server.model.pose_images import PoseImageRef, pose_image_ref
 from odoviz_server.model.thresholds import threshold_to_json
 from odoviz_server.paths import relative_to_root
-from odoviz_server.training.embedders import MODEL_FILES
 from odoviz_server.training.params import EmbedParams
 from odoviz_server.training.torch_support import describe_device, pick_device, require_torch, set_threads
 
@@ -39,21 +37,6 @@ SAMPLED = "sampled_poses.json"
 Progress = Callable[[float, str], None]
 
 
-def model_file(params: EmbedParams, model: Path | None, state_dir: Path) -> Path:
-    """The model to use: the ``model`` input, or the ``model.pt`` (``vae.pt``) of the result of job
-    ``model_job``, a succeeded ``train_descriptor`` (``train_vae``) job.
-
-    Raises:
-        ConfError: neither or both given (:meth:`EmbedKind.parse_params` refuses that at submission),
-            or ``model_job`` is not a job id.
-        NotFoundError: that job's result has neither file (deleted since the submission).
-    """
-    check_model_source(params, model is not None)
-    if model is not None:
-        return Path(model)
-    return first_result_file(state_dir, params.model_job or "", tuple(MODEL_FILES.values()))
-
-
 def check_model_source(params: EmbedParams, has_model_input: bool) -> None:
     """ConfError unless exactly one of the input ``model`` and the parameter ``model_job`` is given."""
     if has_model_input == (params.model_job is not None):
@@ -61,7 +44,7 @@ def check_model_source(params: EmbedParams, has_model_input: bool) -> None:
                         "parameter 'model_job' (a train_descriptor or train_vae job id)")
 
 
-def run_embed(params: EmbedParams, trajectory: Path, model: Path | None, workdir: Path, data_root: Path,
+def run_embed(params: EmbedParams, trajectory: Path, model: Path, workdir: Path, data_root: Path,
               state_dir: Path, registry: Any, *, progress: Progress, log: Callable[[str], None],
               cancelled: Callable[[], bool] = lambda: False, map_chunks: ChunkMap | None = None) -> dict[str, Any]:
     """Describe the trajectory's sampled images; write ``descriptors.npz`` and ``sampled_poses.json``.
@@ -77,7 +60,7 @@ def run_embed(params: EmbedParams, trajectory: Path, model: Path | None, workdir
 
     device = pick_device(params.device)
     set_threads(params.threads)
-    path = model_file(params, model, state_dir)
+    path = Path(model)
     embedder = load_embedder(path, device)
     progress(0.0, "loading the trajectory")
     store = TrajectoryStore(registry, state_dir / "cache", data_root=data_root)

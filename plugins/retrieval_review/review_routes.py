@@ -38,8 +38,9 @@ class ReviewRequest(BaseModel):
     """POST body of a form (b) review: descriptor files (data-root paths) and how to rank them."""
 
     model_config = ConfigDict(extra="forbid")
-    query: str = Field(description="query descriptors (.npy or .npz, N×D), data-root path")
-    database: str = Field(description="database descriptors (.npy or .npz), data-root path")
+    query: str = Field(description="query descriptors (.npy or .npz, N×D), data-root path, or 'job:<id>' "
+                                   "(the descriptors.npz of a succeeded embed job)")
+    database: str = Field(description="database descriptors (.npy or .npz), data-root path or 'job:<id>'")
     k: int = Field(default=svc.MAX_TABLE_K, ge=1, le=100, description="neighbours per query")
     metric: Literal["euclidean", "cosine"] = "euclidean"
     threshold_m: float = Field(default=25.0, ge=0, description="true-positive radius, metres")
@@ -55,6 +56,34 @@ def _folder(root: Path, folder: str) -> Path:
     if not path.is_dir():
         raise NotFoundError(f"{folder!r} is not a folder")
     return path
+
+
+#: A descriptor file named as an embed job's result (form b): ``job:<id>``.
+JOB_FILE = re.compile(r"^job:([0-9a-f]{32})$")
+#: The job kinds whose result form (b) reads, and the file it reads from each.
+DESCRIPTOR_JOBS = {"embed": "descriptors.npz"}
+
+
+def descriptor_file(root: Path, jobs: Any, ref: str) -> tuple[Path, ConfinedFiles | None]:
+    """(path, opener) of a form (b) descriptor file: a data-root path (opener None: the data root's),
+    or ``job:<id>``, the descriptors of a succeeded embed job, read through an opener confined to its
+    result folder.
+
+    Raises:
+        PathError / NotFoundError: a bad data-root path; no such job, or one without that file.
+        ConfError: a job of another kind. JobStateError (409): it has not succeeded.
+    """
+    match = JOB_FILE.match(ref)
+    if match is None:
+        return resolve_in_root(root, ref), None
+    if jobs is None:
+        raise NotFoundError("this server runs no jobs")
+    record = jobs.get(match.group(1))
+    if record.kind not in DESCRIPTOR_JOBS:
+        raise ConfError(f"{ref}: a {record.kind!r} job; descriptors come from "
+                        f"{', '.join(sorted(DESCRIPTOR_JOBS))} jobs")
+    path = jobs.result_file(record.id, DESCRIPTOR_JOBS[record.kind])
+    return path, ConfinedFiles(path.parent, label=f"the result of job {record.id[:8]}")
 
 
 def get_jobs(request: Request) -> Any:
@@ -181,17 +210,21 @@ def make_router(reviews: svc.ReviewStore) -> APIRouter:
         return {**src.names, **svc.epoch_table(settings.data_root, f, epoch, k, keep_twins, src.in_data_root)}
 
     @router.post("/reviews")
-    def create_review(body: ReviewRequest, settings: SettingsDep, store: StoreDep) -> dict[str, Any]:
-        """Compute (or find) the exact top-k of query against database descriptors: the review's summary."""
+    def create_review(body: ReviewRequest, settings: SettingsDep, store: StoreDep,
+                      jobs: JobsDep) -> dict[str, Any]:
+        """Compute (or find) the exact top-k of query against database descriptors (data-root files or
+        embed jobs' results): the review's summary."""
         root = settings.data_root
-        q_path, d_path = resolve_in_root(root, body.query), resolve_in_root(root, body.database)
+        (q_path, q_files), (d_path, d_files) = (descriptor_file(root, jobs, body.query),
+                                                descriptor_file(root, jobs, body.database))
         q_traj = _trajectory(store, root, body.trajectory, body.parser)
         d_traj = _trajectory(store, root, body.database_trajectory, body.parser) or q_traj
         rid = svc.review_id([stamp(q_path), stamp(d_path), body.k, body.metric, body.threshold_m,
                              q_traj.id if q_traj else None, d_traj.id if d_traj else None])
         found = reviews.find(rid)
         if found is None:
-            found = svc.compute_review(rid, svc.read_side(root, q_path, q_traj), svc.read_side(root, d_path, d_traj),
+            found = svc.compute_review(rid, svc.read_side(root, q_path, q_traj, files=q_files),
+                                       svc.read_side(root, d_path, d_traj, files=d_files),
                                        body.k, body.metric, body.threshold_m, DEFAULT_MAX_BYTES)
             reviews.put(found)
         return svc.review_summary(root, found)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from odoviz_server.jobs.job_refs import JobRef
+from odoviz_server.jobs.job_refs import JobRef, first_result_file
 from odoviz_server.jobs.kinds import InputSpec, JobCancelled, JobKind, Reporter
 from odoviz_server.training import TRAIN_EXTRA
 from odoviz_server.training.embedders import MODEL_FILES
@@ -71,10 +71,14 @@ class EmbedKind(JobKind):
     def run(self, params: EmbedParams, inputs: dict[str, Path], workdir: Path,
             reporter: Reporter) -> dict[str, Any]:
         from odoviz_server.training.cancelled import TrainingCancelled
-        from odoviz_server.training.embed_job import run_embed
+        from odoviz_server.training.embed_job import check_model_source, run_embed
 
+        check_model_source(params, "model" in inputs)
+        # model_job was checked at submission; the file is looked up again (the job may be gone since).
+        model = inputs["model"] if "model" in inputs else \
+            first_result_file(reporter.env.state_dir, params.model_job or "", tuple(MODEL_FILES.values()))
         try:
-            return run_embed(params, inputs["trajectory"], inputs.get("model"), workdir, reporter.env.data_root,
+            return run_embed(params, inputs["trajectory"], model, workdir, reporter.env.data_root,
                              reporter.env.state_dir, reporter.env.registry(), progress=reporter.progress,
                              log=reporter.log, cancelled=reporter.cancelled,
                              map_chunks=reporter.env.map_chunks if reporter.env.distributed else None)

@@ -26,7 +26,8 @@ logger = logging.getLogger(__name__)
 POLL_S = 0.5
 FINAL = ("succeeded", "failed", "cancelled", "interrupted")
 #: The review page (the retrieval_review plugin's static page), which opens a job's review sets by id.
-REVIEW_URL = "/plugins/retrieval_review/review.html?job={id}"
+REVIEW_PAGE = "/plugins/retrieval_review/review.html"
+REVIEW_URL = REVIEW_PAGE + "?job={id}"
 #: A job's result listing (GET /api/jobs/{id}/result) and one of its files.
 RESULT_URL = "/api/jobs/{id}/result"
 FILE_URL = "/api/jobs/{id}/files/{name}"
@@ -194,7 +195,9 @@ def links_markdown(kind: str, job_id: str, record: Any) -> str:
         if kind == "embed":
             out.append(f"[{summary.get('file', 'descriptors.npz')}]"
                        f"({FILE_URL.format(id=job_id, name=summary.get('file', 'descriptors.npz'))}); "
-                       "map with them: HTMap → Run HTMap → Descriptor *embed job*")
+                       "map with them: HTMap → Run HTMap → Descriptor *embed job*; review them: "
+                       f"[review page]({REVIEW_PAGE}) form (b), query `job:{job_id}`, trajectory "
+                       f"`{summary.get('trajectory', '')}`")
     return " · ".join(out)
 
 

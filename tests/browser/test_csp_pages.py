@@ -61,12 +61,10 @@ def open_page(browser: Any, base_url: str) -> Iterator[Callable[[str], tuple[Any
         context = browser.new_context(viewport={"width": 1200, "height": 800})
         contexts.append(context)
         page = context.new_page()
-        page.set_default_timeout(30_000)
+        page.set_default_timeout(60_000)  # 2 CPUs may be busy with viser and Chromium
         page.add_init_script(RECORD)
         console: list[str] = []
         page.on("console", lambda m: console.append(m.text) if "Content Security Policy" in m.text else None)
-        page.on("console", lambda m: print("CONSOLE", m.text[:200]))
-        page.on("pageerror", lambda e: print("PAGEERROR", str(e)[:300]))
         response = page.goto(base_url + path)
         assert response is not None and "content-security-policy" in response.headers
         return page, console
