@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from odoviz_server.curation import pipelines as curation
-from odoviz_server.curation.exports import Traversal
+from odoviz_server.curation.exports import Traversal, sampled_poses_record
 from odoviz_server.curation.locations import LocationClasses
 from odoviz_server.curation.matching import Matches, MatchParams
 from odoviz_server.curation.text_exports import write_export_files
@@ -208,8 +208,7 @@ class Sample:
 
     def record(self) -> dict[str, Any]:
         """The ``sampled_poses`` export record (docs/exports.md)."""
-        sampled = curation.Sampled(self.indices, self.every_m, self.every_deg)
-        return curation.sampled_export(self.of.traversal, sampled, self.of.base)
+        return sampled_poses_record(self.of.traversal, self.indices, self.settings, self.of.base)
 
     def export(self, path: Path | str, format: str = "json") -> list[Path]:  # noqa: A002
         """Write the sampled poses as ``format`` (json, tum, kitti, csv); returns the files written

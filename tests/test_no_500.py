@@ -274,3 +274,16 @@ def test_errors_never_break_the_keep_alive_connection(root: Path, tmp_path: Path
         boom = http.get("/test/boom")
         assert boom.status_code == 500 and boom.json()["error"] == "InternalError"
         assert "a bug in a route" not in boom.text  # the traceback goes to the log, not the client
+
+
+def test_a_lone_surrogate_in_a_path_is_4xx(client: TestClient) -> None:
+    """An ASGI server that decodes invalid UTF-8 with surrogateescape hands the app lone surrogates:
+    the file system cannot encode them (UnicodeEncodeError), which must not be a 500."""
+    from test_traversal_suite import raw_request
+
+    code, body = raw_request(client.app, "GET", "/api/images/\udcc0\udcae/x.png",  # type: ignore[arg-type]
+                             query="placeholder=false")
+    assert code == 403 and b"PathError" in body, body
+    answer = client.post("/api/trajectories", content=b'{"path": "kitti/\\ud800.txt"}',
+                         headers={"content-type": "application/json"})
+    assert answer.status_code == 403 and answer.json()["error"] == "PathError"

@@ -82,6 +82,9 @@ def test_exports_round_trip_through_our_tum_parser(shared_data: Path, state: Pat
     np.testing.assert_allclose(back.positions_xyz_m, s.positions_xyz_m, rtol=0, atol=1e-6)
     np.testing.assert_allclose(back.timestamps_s, s.timestamps_s, rtol=0, atol=1e-6)
     assert s.record()["provenance"]["traversals"][0]["source"] == str(shared_data / DAY)  # absolute: no data root
+    assert s.record()["provenance"]["parameters"] == {"every_m": 12.0, "every_deg": 15.0}
+    dense = ov.open(shared_data / DAY, state_dir=state).all_poses()
+    assert len(dense) == 5000 and dense.record()["provenance"]["parameters"] == {"all": True}
 
 
 def test_cache_is_the_cli_s_and_confinement_follows_data_root(shared_data: Path, state: Path,

@@ -67,4 +67,5 @@ def trajectory_nbytes(trajectory: Trajectory) -> int:
                                        trajectory.valid, trajectory.indices, *trajectory.images.values()]
     if trajectory.point_cloud is not None:
         arrays += [trajectory.point_cloud.xyz_m, trajectory.point_cloud.rgb]
-    return sum(int(a.nbytes) for a in arrays if a is not None)
+    unique = {id(a): a for a in arrays if a is not None}  # cameras may share one array of names (KITTI)
+    return sum(int(a.nbytes) for a in unique.values())

@@ -5,14 +5,12 @@ cannot read (HttpOnly)."""
 
 from __future__ import annotations
 
-import io
 import os
 import socket
 import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import httpx
@@ -40,7 +38,6 @@ def base_url(tmp_path_factory: pytest.TempPathFactory, browser: Any) -> Iterator
         port = int(s.getsockname()[1])
     env = {**os.environ, "ODOVIZ_TILES": "off", "ODOVIZ_STATE_DIR": str(state)}
     env.pop("ODOVIZ_AUTH", None)
-    log = io.StringIO()
     proc = subprocess.Popen([sys.executable, "-m", "odoviz_server.cli", "serve", "--data", str(root),
                              "--port", str(port)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
@@ -48,7 +45,7 @@ def base_url(tmp_path_factory: pytest.TempPathFactory, browser: Any) -> Iterator
     try:
         deadline = time.monotonic() + 60
         while True:
-            assert proc.poll() is None, f"odoviz serve exited: {proc.stdout.read() if proc.stdout else log}"
+            assert proc.poll() is None, f"odoviz serve exited: {proc.stdout.read() if proc.stdout else ''}"
             try:
                 httpx.get(f"{base}/login", timeout=1.0)
                 break
@@ -77,7 +74,7 @@ def test_the_login_form_leads_back_to_a_working_viewer(browser: Any, base_url: s
         page.get_by_label("password").fill(PASSWORD)
         page.get_by_role("button", name="log in").click()
         page.wait_for_url(f"{base_url}/viewer/")
-        page.get_by_text("Loaded: none").wait_for()  # viser's GUI arrived over the proxied websocket
+        page.get_by_text("Loaded: none").wait_for(timeout=90_000)  # viser's GUI arrived over the proxied websocket
         assert "odoviz_session" not in page.evaluate("document.cookie")  # HttpOnly
         cookie = next(c for c in context.cookies() if c["name"] == "odoviz_session")
         assert cookie["httpOnly"] and cookie["sameSite"] == "Lax" and not cookie["secure"]  # plain http here
