@@ -7,7 +7,10 @@ process's peak resident set (``VmHWM`` in /proc) before and after each attack:
 * three thumbnails (``/api/images/...?max_size=256``) of a 20000 x 20000 PNG (a few hundred KB on
   disk, 400 MB as grey pixels, 1.2 GB as RGB);
 * seven parsers forced over a 200 MB text file (``POST /api/trajectories`` with ``parser``);
-* the in-memory trajectory LRU after loading three 500 000-pose KITTI files (``memory_usage``).
+* the in-memory trajectory LRU after loading three 500 000-pose KITTI files (``memory_usage``, in
+  this process, for three byte bounds).
+
+Each attack runs on a fresh server so that each peak is its own.
 
 ``--baseline`` also runs each attack with its limit raised out of the way (what the server did
 before the limits); that needs a few GB of free memory.
@@ -23,6 +26,7 @@ import struct
 import sys
 import tempfile
 import zlib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -96,26 +100,52 @@ def body_attack(server: LiveServer) -> str:
     return f"chunked: {sent} MiB taken, {status}; declared: {declared}"
 
 
-def run(root: Path, state: Path, limits: dict[str, Any], label: str) -> None:
-    print(f"\n== {label}")
-    settings = {"data_root": str(root), "state_dir": str(state), **limits}
-    with live_server(settings, timeout_s=120) as server, httpx.Client(base_url=server.url, timeout=600) as http:
-        before = server.memory_kib("VmHWM")
-        print(f"server at start: {before / 1024:.0f} MiB peak RSS")
-        outcome = body_attack(server)
-        print(f"300 MB body: {outcome}; peak RSS +{grown_mib(server, before):.0f} MiB")
-        before = server.memory_kib("VmHWM")
+def attacks(root: Path) -> dict[str, Callable[[LiveServer, httpx.Client], str]]:
+    size = (root / "big" / "big.txt").stat().st_size / 1e6
+
+    def body(server: LiveServer, http: httpx.Client) -> str:
+        return f"300 MB body: {body_attack(server)}"
+
+    def thumbnails(server: LiveServer, http: httpx.Client) -> str:
         codes = [http.get("/api/images/pics/bomb.png", params={"max_size": 256}).status_code for _ in range(3)]
-        print(f"3 thumbnails of a 20000x20000 PNG: {codes}; peak RSS +{grown_mib(server, before):.0f} MiB")
-        before = server.memory_kib("VmHWM")
-        codes = [http.post("/api/trajectories", json={"path": "big/big.txt", "parser": p}).status_code for p in PARSERS]
-        size = (root / "big" / "big.txt").stat().st_size / 1e6
-        print(f"7 parsers forced over a {size:.0f} MB file: {codes}; peak RSS +{grown_mib(server, before):.0f} MiB")
-        before_rss = server.memory_kib("VmRSS")
-        for k in range(3):
-            http.post("/api/trajectories", json={"path": f"kitti/poses/0{k}.txt"})
-        print(f"3 x 500000-pose KITTI loads: RSS +{(server.memory_kib('VmRSS') - before_rss) / 1024:.0f} MiB "
-              f"(memory_trajectory_bytes {limits.get('memory_trajectory_bytes', 'default')})")
+        return f"3 thumbnails of a 20000x20000 PNG: {codes}"
+
+    def parsers(server: LiveServer, http: httpx.Client) -> str:
+        codes = [http.post("/api/trajectories", json={"path": "big/big.txt", "parser": p}).status_code
+                 for p in PARSERS]
+        return f"7 parsers forced over a {size:.0f} MB KITTI-format file: {codes}"
+
+    return {"body": body, "thumbnails": thumbnails, "parsers": parsers}
+
+
+def run(root: Path, state: Path, limits: dict[str, Any], label: str) -> None:
+    """Each attack on a fresh server, so each peak is its own."""
+    print(f"\n== {label}")
+    for name, attack in attacks(root).items():
+        folder = state / name
+        folder.mkdir(parents=True)
+        settings = {"data_root": str(root), "state_dir": str(folder), **limits}
+        with live_server(settings, timeout_s=120) as server, httpx.Client(base_url=server.url, timeout=600) as http:
+            before = server.memory_kib("VmHWM")
+            outcome = attack(server, http)
+            print(f"{outcome}; peak RSS {before / 1024:.0f} -> {server.memory_kib('VmHWM') / 1024:.0f} MiB "
+                  f"(+{grown_mib(server, before):.0f})", flush=True)
+
+
+def lru(root: Path, state: Path) -> None:
+    """What the in-memory LRU holds after three 500 000-pose loads, per byte bound (in process)."""
+    from odoviz_server.model.limits import trajectory_nbytes
+    from odoviz_server.model.trajectory_store import TrajectoryStore
+    from odoviz_server.registry import build_registry
+
+    registry = build_registry(use_entry_points=False)
+    print("\n== the trajectory LRU after loading three 500000-pose KITTI files")
+    for bound in (1 << 34, 512 * MIB, 64 * MIB):
+        store = TrajectoryStore(registry, state / "lru-cache", data_root=root, memory_bytes=bound)
+        sizes = [trajectory_nbytes(store.open(root / "kitti" / "poses" / f"0{k}.txt").trajectory) for k in range(3)]
+        count, held = store.memory_usage()
+        print(f"memory_trajectory_bytes {bound / MIB:.0f} MiB: holds {count} trajectories, {held / MIB:.0f} MiB "
+              f"(each {sizes[0] / MIB:.0f} MiB of arrays)")
 
 
 def main() -> None:
@@ -127,12 +157,12 @@ def main() -> None:
         base = Path(tmp)
         root = layout(base)
         (base / "state-limits").mkdir()
-        run(root, base / "state-limits", {"memory_trajectory_bytes": 64 * MIB}, "with the limits (defaults; LRU 64 MiB)")
+        run(root, base / "state-limits", {}, "with the limits (the defaults)")
         if args.baseline:
             (base / "state-raised").mkdir()
-            raised = {"max_body_bytes": 1 << 30, "max_image_pixels": 1 << 30, "max_parser_input_bytes": 1 << 30,
-                      "memory_trajectory_bytes": 1 << 34}
+            raised = {"max_body_bytes": 1 << 30, "max_image_pixels": 1 << 30, "max_parser_input_bytes": 1 << 30}
             run(root, base / "state-raised", raised, "limits raised out of the way (the server before them)")
+        lru(root, base)
 
 
 if __name__ == "__main__":

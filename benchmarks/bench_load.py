@@ -6,8 +6,8 @@ The server is a subprocess serving the demo data root (with images) from a fresh
 the state folder and each simulated user logs in once (POST /api/auth/login: a session cookie, as
 a browser would); ``--auth off`` serves without accounts. The users have no think time: each sends
 its next request when the last one answered (a closed loop), so the figures are the server's
-throughput at 50 concurrent clients and the latency those clients see. Each run warms up (logins,
-the first loads), resets the counters, then measures ``--duration`` seconds; figures are printed per
+throughput at 50 concurrent clients and the latency those clients see. Each run waits for every
+user to log in, warms up, resets the counters, then measures ``--duration`` seconds; figures are printed per
 run and as the median of the runs. Rate limits stay at their defaults (a 429 counts as a failure).
 
 Run: ``pip install -e ".[bench]" && python benchmarks/bench_load.py [--users 50] [--duration 30]
@@ -26,7 +26,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-import gevent  # locust's runtime (it is installed with locust)
+# httpcore before locust, whose import patches the standard library for gevent: httpcore imports
+# trio, which needs select.epoll (gone once patched). gevent is locust's runtime.
+import gevent
+import httpcore  # noqa: F401
 import httpx
 from locust import HttpUser, constant, task
 from locust.env import Environment
@@ -57,6 +60,7 @@ class LabUser(HttpUser):
             name = f"user{next(self.names) % SHARED['users']}"
             r = self.client.post("/api/auth/login", json={"username": name, "password": PASSWORD}, name="login")
             r.raise_for_status()
+        SHARED["started"] += 1
 
     @task(3)
     def list_folder(self) -> None:
@@ -104,7 +108,11 @@ def prepare(base: str, auth: bool) -> None:
 def one_run(base: str, users: int, warmup_s: float, duration_s: float) -> dict[str, Any]:
     env = Environment(user_classes=[LabUser], host=base)
     runner = env.create_local_runner()
+    SHARED["started"] = 0
     runner.start(users, spawn_rate=users)
+    deadline = time.monotonic() + 300
+    while SHARED["started"] < users and time.monotonic() < deadline:  # logins (argon2) are not measured
+        gevent.sleep(0.2)
     gevent.sleep(warmup_s)
     env.stats.reset_all()
     started = time.monotonic()
@@ -126,7 +134,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--users", type=int, default=50)
     parser.add_argument("--duration", type=float, default=30.0, help="measured seconds per run")
-    parser.add_argument("--warmup", type=float, default=10.0, help="seconds before the counters are reset")
+    parser.add_argument("--warmup", type=float, default=5.0,
+                        help="seconds after every user has logged in before the counters are reset")
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--auth", choices=("on", "off"), default=None,
                         help="default: on when the accounts code (odoviz_server.auth) is installed")

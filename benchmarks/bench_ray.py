@@ -10,7 +10,8 @@ verification (its describe step is the part spread over the cluster).
 Timed: wall seconds from submission to ``succeeded`` (the record's ``elapsed_s`` is printed too),
 median of ``--runs``. On a machine with 2 CPUs, two 1-CPU nodes are the most it can show.
 
-Run: ``python benchmarks/bench_ray.py [--length 300] [--runs 3]`` (needs ``odoviz-server[cluster,train]``).
+Run: ``PYTHONPATH=. python benchmarks/bench_ray.py [--length 300] [--runs 3]`` (needs
+``odoviz-server[cluster,train]``).
 """
 
 from __future__ import annotations
@@ -96,6 +97,7 @@ def main() -> None:
     parser.add_argument("--length", type=float, default=300.0, help="route length, metres")
     parser.add_argument("--runs", type=int, default=3)
     args = parser.parse_args()
+    import bench_ray  # this file by its module name: Ray's workers import the kind and registry from it
     import ray
     import torch
 
@@ -116,10 +118,11 @@ def main() -> None:
             ("embed", {"device": "cpu", "all_poses": True, "batch_size": 16, "threads": 1},
              {"trajectory": trajectory, "model": "model.pt"}),
             ("htmap", {"verification": False, "every_m": 0.5}, {"trajectory": trajectory})]
-    kinds = [NoopKind, HTMapKind, EmbedKind]
+    kinds = [bench_ray.NoopKind, HTMapKind, EmbedKind]
+    registry = bench_ray.small_registry
     rows: dict[str, list[str]] = {name: [] for name, _, _ in jobs}
     local = JobRunner(Settings(data_root=root, state_dir=work / "local", job_workers=1), kinds,
-                      registry_factory=small_registry)
+                      registry_factory=registry)
     for name, params, inputs in jobs:
         rows[name].append(_time(local, name, params, inputs, args.runs))
     local.stop()
@@ -138,7 +141,7 @@ def main() -> None:
             while len([n for n in ray.nodes() if n["Alive"]]) < count:
                 time.sleep(0.5)
             runner = JobRunner(Settings(data_root=root, state_dir=work / f"ray{count}", executor="ray",
-                                        ray_address=f"127.0.0.1:{port}"), kinds, registry_factory=small_registry)
+                                        ray_address=f"127.0.0.1:{port}"), kinds, registry_factory=registry)
             for name, params, inputs in jobs:
                 rows[name].append(_time(runner, name, params, inputs, args.runs))
             runner.stop()

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -51,7 +51,7 @@ class RobotCarImageTableParser(RobotCarParser):
                    "time_diff, then the INS columns): one pose per image, images under stereo/centre")
     file_patterns = ("*.csv",)
     header = COLUMNS
-    default_conf: Mapping[str, Any] = {"camera": "stereo_centre", "origin_lla": None}
+    default_conf: ClassVar[Mapping[str, Any]] = {"camera": "stereo_centre", "origin_lla": None}
 
     @classmethod
     def companions(cls, path: Path, conf: Mapping[str, Any]) -> Sequence[Path]:
@@ -69,7 +69,8 @@ class RobotCarImageTableParser(RobotCarParser):
         c = read_table(path, COLUMNS, int_cols=INTS, float_cols=FLOATS, files=self.files).columns
         t_us = c[0]
         lla = np.column_stack([c[4], c[5], c[6]])
-        origin = tuple(float(v) for v in conf["origin_lla"]) if conf["origin_lla"] is not None else \
+        given = conf["origin_lla"]
+        origin = (float(given[0]), float(given[1]), float(given[2])) if given is not None else \
             (float(lla[0, 0]), float(lla[0, 1]), float(lla[0, 2]))
         gap_ms = float(np.max(np.abs(c[2]))) / 1e3
         meta = TrajectoryMeta(

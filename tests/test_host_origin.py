@@ -19,7 +19,13 @@ from fastapi.testclient import TestClient
 from pydantic import ValidationError
 from starlette.testclient import WebSocketDenialResponse
 
-from odoviz_server.api.security import allowed_host_patterns, host_allowed, origin_key, same_origin, split_host
+from odoviz_server.api.security import (
+    allowed_host_patterns,
+    host_allowed,
+    origin_key,
+    same_origin,
+    split_host,
+)
 from odoviz_server.app import create_app
 from odoviz_server.errors import ConfError
 from odoviz_server.settings import Settings, settings_from_env

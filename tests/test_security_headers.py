@@ -11,7 +11,13 @@ from fastapi import FastAPI
 from fastapi.responses import PlainTextResponse
 from fastapi.testclient import TestClient
 
-from odoviz_server.api.security import CSP_DOCS, CSP_STRICT, CSP_VIEWER, HostOriginMiddleware, security_headers
+from odoviz_server.api.security import (
+    CSP_DOCS,
+    CSP_STRICT,
+    CSP_VIEWER,
+    HostOriginMiddleware,
+    security_headers,
+)
 from odoviz_server.app import create_app
 from odoviz_server.settings import Settings
 

@@ -150,6 +150,6 @@ class LastResort:
                           scope.get("path"), error)
                 return
             log.error("unexpected error on %s %s", scope.get("method"), scope.get("path"), exc_info=error)
-            body = {"error": "InternalError", "message": "internal server error (see the server log)"}
+            body: dict[str, object] = {"error": "InternalError", "message": "internal server error (see the server log)"}
             for message in _json_response(500, body):
                 await send(message)

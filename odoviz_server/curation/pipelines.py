@@ -49,8 +49,9 @@ def sample(traversal: Traversal, every_m: float | None = None, every_deg: float 
     """Adaptive sampling (Algorithm 1) with the parser's defaults for omitted thresholds.
 
     Args:
-        steps: the trajectory's prefix sums when already at hand (a server memoises them so that
-            a slider's requests each cost one ``sample_steps``).
+        steps: the trajectory's prefix sums when already at hand. Omitted, :func:`steps_of` gives
+            the ones kept with the trajectory (computed on its first sampling), so that every
+            later call, from a slider, the API, the CLI or a job, costs one ``sample_steps``.
     """
     defaults = traversal.parser.default_sampling
     tau_d = defaults.every_m if every_m is None else every_m
@@ -119,8 +120,13 @@ class Sampling(BaseModel):
 
 
 def cached_steps(memo: Memo, loaded: LoadedTrajectory) -> Steps:
-    """Prefix sums of ``loaded`` for sampling, computed once per trajectory."""
-    return memo.get((loaded.id, "steps"), lambda: steps_of(loaded.trajectory, loaded.parser.ground_axes))
+    """Prefix sums of ``loaded`` for sampling, computed once per trajectory.
+
+    They are kept with the trajectory object itself (:func:`steps_of`), not in ``memo``, so that
+    callers without the server's memo (CLI, jobs) share them too; ``memo`` stays in the signature
+    for the callers that pass it."""
+    del memo
+    return steps_of(loaded.trajectory, loaded.parser.ground_axes)
 
 
 def sampled(memo: Memo, loaded: LoadedTrajectory, sampling: Sampling) -> Sampled:

@@ -18,12 +18,15 @@ Operations return new objects; arrays are read-only so several users can share o
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from odoviz_server.errors import ConfError, OdovizError
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -100,6 +103,21 @@ class Trajectory:
         put(self, "valid", _frozen(valid, np.bool_, (n,), "valid"))
         indices = np.arange(n) if self.indices is None else self.indices
         put(self, "indices", _frozen(indices, np.int64, (n,), "indices"))
+        put(self, "_derived", {})  # see derived(); not a field: replace() and select() start empty
+
+    def derived(self, key: Hashable, compute: Callable[[], T]) -> T:
+        """``compute()``, called once per trajectory object and ``key``, then kept with it.
+
+        For values that depend only on the (immutable) poses, such as sampling's per-step
+        distance and heading sums, so that every user of one loaded trajectory (the viewer's slider,
+        the API, the CLI, jobs) shares one computation. Two threads asking at once may both
+        compute; one result is kept. The value must not be modified by its users.
+        """
+        cache: dict[Hashable, Any] = self._derived  # type: ignore[attr-defined]
+        try:
+            return cache[key]  # type: ignore[no-any-return]
+        except KeyError:
+            return cache.setdefault(key, compute())  # type: ignore[no-any-return]
 
     def __len__(self) -> int:
         return len(self.timestamps_s)

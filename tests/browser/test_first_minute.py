@@ -101,8 +101,8 @@ def new_page(browser: Any) -> Iterator[Any]:
 
 
 def loaded_list(page: Any) -> str:
-    """The Data folder's status markdown (``Drew …`` then the ``Loaded:`` list)."""
-    return str(page.get_by_text(re.compile(r"^Loaded:")).first.inner_text())
+    """The items of the Data folder's ``Loaded:`` list (``1: <path>`` each), one per line."""
+    return "\n".join(t for t in page.locator("li").all_inner_texts() if re.match(r"\d+: ", t))
 
 
 def test_first_start_shows_progress_and_answers_before_the_images(fresh: FreshServer) -> None:
@@ -121,7 +121,7 @@ def test_first_start_shows_progress_and_answers_before_the_images(fresh: FreshSe
 
 def test_first_view_draws_the_three_traversals(fresh: FreshServer, new_page: Any) -> None:
     page = new_page(f"{fresh.base}/viewer/")
-    page.get_by_text(re.compile(r"^Drew \d+ poses of `oxford_robotcar/2015-02-03")).wait_for()
+    page.get_by_text(re.compile(r"^Drew \d+ poses of oxford_robotcar/2015-02-03")).wait_for()
     listed = loaded_list(page)
     assert all(run in listed for run in RUNS), listed
     wait_for_pixels(page, lambda rgb: red_orange(rgb).sum() > MIN_PIXELS, timeout_s=30)
@@ -129,7 +129,7 @@ def test_first_view_draws_the_three_traversals(fresh: FreshServer, new_page: Any
 
 def test_deep_link_opens_only_the_named_trajectories(fresh: FreshServer, new_page: Any) -> None:
     page = new_page(f"{fresh.base}/viewer/?load=kitti/poses/00.txt&load=new_college/ImageCollectionCoordinates.txt")
-    page.get_by_text(re.compile(r"^Drew \d+ poses of `new_college/")).wait_for()
+    page.get_by_text(re.compile(r"^Drew \d+ poses of new_college/")).wait_for()
     listed = loaded_list(page)
     assert "00.txt" in listed and "ImageCollectionCoordinates" in listed
     assert not any(run in listed for run in RUNS), listed  # the first view is not added to a link
@@ -150,7 +150,7 @@ def test_data_root_page_offers_only_recognised_files(fresh: FreshServer, new_pag
     link = row.get_by_role("link", name="3D")
     assert link.get_attribute("href") == "/viewer/?load=kitti/poses/00.txt"
     link.click()
-    page.get_by_text(re.compile(r"^Drew \d+ poses of `kitti/poses/00.txt`")).wait_for()
+    page.get_by_text(re.compile(r"^Drew \d+ poses of kitti/poses/00.txt")).wait_for()
 
 
 def test_api_docs_render_with_the_network_off(fresh: FreshServer, new_page: Any) -> None:
