@@ -2,7 +2,7 @@
 
 Two pure ASGI middlewares (docs/deploy.md says what each protects):
 
-* :class:`HostOriginMiddleware` (outermost): a ``Host`` not in ``settings.allowed_hosts`` gets
+* :class:`HostOriginMiddleware` (the first middleware added with ``add_middleware`` to run): a ``Host`` not in ``settings.allowed_hosts`` gets
   400 ``{"error": "InvalidHost"}`` (DNS rebinding: a page of ``attacker.example`` re-pointed at the
   server still sends ``Host: attacker.example``); a websocket handshake or a POST/PUT/PATCH/DELETE
   whose ``Origin`` is neither the server itself nor in ``settings.allowed_origins``, or that a browser

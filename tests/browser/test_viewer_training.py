@@ -6,6 +6,7 @@ status follows the job with the loss, and the finished job links its review page
 from __future__ import annotations
 
 import re
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -18,11 +19,25 @@ DUSK = "oxford_robotcar/2014-12-09-16-02-47/gps/ins.csv"
 #: What the folder has no widget for: small evaluation sets, Eq. 4.3 batches of 4 classes × 2 images.
 EXTRA = ('{"tiny_width": 4, "block_channels": 8, "L": 4, "n_s": 2, "eval_classes": 6, "eval_per_class": 2, '
          '"threads": 1}')
-JOB_MS = 240_000
+JOB_MS = 600_000
+#: How long any step may wait: the folder runs a training job beside the server on a shared machine.
+STEP_MS = 120_000
 
 
-def test_train_a_descriptor_from_the_training_folder(open_viewer: Any) -> None:
-    page = open_viewer()
+@pytest.fixture()
+def page(browser: Any, viewer_url: str) -> Iterator[Any]:
+    """The viewer in a new browser context (as ``open_viewer``), with waits sized for a machine busy
+    training: the job's worker process competes with the server and the browser for the CPUs."""
+    context = browser.new_context(viewport={"width": 1200, "height": 800})
+    opened = context.new_page()
+    opened.set_default_timeout(STEP_MS)
+    opened.goto(viewer_url)
+    opened.get_by_text("Loaded: none").wait_for()
+    yield opened
+    context.close()
+
+
+def test_train_a_descriptor_from_the_training_folder(page: Any) -> None:
     load(page, INS)
     load(page, DUSK)
     open_folder(page, "Training")
