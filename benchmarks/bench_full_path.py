@@ -132,7 +132,7 @@ def run_size(registry: Registry, ins: Path, cache: Path, runs: int, stages: set[
     """Time each stage on ``ins``; returns the outputs for ``--save`` / ``--compare``."""
     p = Path_(registry, ins, cache)
     out: dict[str, np.ndarray] = {}
-    rows = sum(1 for _ in open(ins, "rb")) - 1
+    rows = ins.read_bytes().count(b"\n") - 1
     print(f"{ins.parent.parent.name}: {rows:,} INS rows, {ins.stat().st_size / 1e6:.1f} MB", flush=True)
     if "parse" in stages:
         t = timed("parse -> image poses (no cache)", p.parse, runs)

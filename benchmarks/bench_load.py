@@ -170,7 +170,8 @@ def main() -> None:
                 print(f"run {run + 1}: {r['rps']:.0f} req/s, p50 {r['p50_ms']:.0f} ms, p99 {r['p99_ms']:.0f} ms, "
                       f"{r['requests']} requests, {r['failures']} failures ({r['rate_limited']} rate-limited)")
                 for name, (n, p50, p99) in r["per_route"].items():
-                    print(f"    {name:42s} {n:6d} requests, p50 {p50:5.0f} ms, p99 {p99:5.0f} ms")
+                    if n:
+                            print(f"    {name:42s} {n:6d} requests, p50 {p50:5.0f} ms, p99 {p99:5.0f} ms")
             print(f"median of {opts.runs} runs: {statistics.median(r['rps'] for r in results):.0f} req/s, "
                   f"p50 {statistics.median(r['p50_ms'] for r in results):.0f} ms, "
                   f"p99 {statistics.median(r['p99_ms'] for r in results):.0f} ms, "

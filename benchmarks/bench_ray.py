@@ -132,7 +132,11 @@ def main() -> None:
     nodes = [_node(["--head", "--port", str(port), "--include-dashboard=false",
                     "--ray-client-server-port", str(_free_port())], env, temp)]
     try:
-        time.sleep(5)
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:  # the head's GCS port answers: it is up
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=1.0):
+                break
+            time.sleep(0.5)
         for count in (1, 2):
             if count == 2:
                 nodes.append(_node(["--address", f"127.0.0.1:{port}"], env, temp))

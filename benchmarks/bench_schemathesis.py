@@ -19,6 +19,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from live_server import live_server  # noqa: E402
 
 from odoviz_server.auth.store import UserStore, users_path  # noqa: E402

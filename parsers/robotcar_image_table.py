@@ -78,7 +78,8 @@ class RobotCarImageTableParser(RobotCarParser):
             origin_lla=origin, pose_source=POSE_SOURCE,
             notes=(f"{len(t_us)} images, each with the INS record the table joined to it "
                    f"(at most {gap_ms:.1f} ms apart, time_diff)",),
-            frame=f"positions: ENU metres (x east, y north, z up) about origin_lla; {NED_BODY}")
+            frame=f"positions: ENU metres (x east, y north, z up) about origin_lla; {NED_BODY}",
+            orientation_frame="ned")
         n = len(t_us)
         trajectory = Trajectory(
             timestamps_s=read_only(t_us / 1e6), timestamps_us=read_only(np.ascontiguousarray(t_us)),

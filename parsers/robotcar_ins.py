@@ -61,6 +61,8 @@ class RobotCarInsParser(RobotCarParser):
         rec = Records(timestamps_us=c[0], lla=(c[2], c[3], c[4]), headings_deg=np.mod(np.degrees(c[14]), 360.0),
                       rpy_rad=(c[12], c[13], c[14]))
         trajectory = build_trajectory(self, path, conf, rec, "INS", NED_BODY, progress)
+        # The INS roll/pitch/yaw are body-to-NED (true north), beside ENU/UTM positions: say so for exports.
+        trajectory = trajectory.replace(meta=dataclasses.replace(trajectory.meta, orientation_frame="ned"))
         return utm_positions(trajectory, c[0], (c[2][0], c[3][0]), (c[5], c[6], c[7]), conf["origin_lla"])
 
 

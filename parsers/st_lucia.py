@@ -113,7 +113,7 @@ class StLuciaParser(Parser):
         return TrajectoryMeta(dataset=self.dataset, parser=self.name, parser_version=self.version,
                               source_files=tuple(str(f) for f in files), origin_lla=origin,
                               frame=f"positions: ENU metres about origin_lla; {NED_BODY}",
-                              pose_source=pose_source, notes=tuple(notes))
+                              pose_source=pose_source, notes=tuple(notes), orientation_frame="ned")
 
     @classmethod
     def companions(cls, path: Path, conf: Mapping[str, Any]) -> Sequence[Path]:

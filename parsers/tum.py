@@ -1,12 +1,12 @@
 """TUM RGB-D trajectory files: ``timestamp tx ty tz qx qy qz qw`` per line, ``#`` comments.
 
-The quaternion is the body-to-world rotation. TUM frames have no north: headings take the world as
-ENU-like (x east, y north, z up) and the body's x axis as forward, so heading = 90° − yaw, where
-yaw is the counter-clockwise angle of the body x axis from world x (0 = +y, clockwise from above).
-
-The file does not say which world axis is up: conf ``up_axis`` (default ``+z``, gravity-aligned
-motion-capture frames) names it, and with it the ground plane of the summary's ground-plane length
-(``-y`` for estimates written in a camera frame, y down). Real ground-truth files repeat a few
+The quaternion is the body-to-world rotation. The file does not say which world axis is up: conf
+``up_axis`` (default ``+z``, gravity-aligned motion-capture frames; ``-y`` for estimates written in a
+camera frame, y down) names it. The trajectory carries it (``meta.up_axis``, ``meta.ground_axes``), so
+ground-plane lengths, sampling, matching and locations measure in the plane across it. TUM frames have
+no north: headings are measured about that up axis (``model/up_axis.py``): with ``+z`` the world is
+taken as ENU-like (x east, y north) and the body's x axis as forward, so heading = 90° − yaw (0 = +y,
+clockwise from above); with ``-y`` as a camera frame (x east, z north) and the body's z axis as forward. Real ground-truth files repeat a few
 timestamps exactly (two different poses at one stamp); conf ``repeated_timestamps`` keeps them
 (default, as evo does), drops the later row of each, or refuses the file. Timestamps that go back
 are always refused.
@@ -30,8 +30,8 @@ from odoviz_server.io.textio import (
     require_finite,
 )
 from odoviz_server.model.parser_base import UP_AXES, Parser, Progress, SamplingDefaults, no_progress
-from odoviz_server.model.rotations import yaw_deg_from_wxyz
 from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
+from odoviz_server.model.up_axis import headings_deg_about
 from odoviz_server.registry import Registry
 
 COLUMNS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
@@ -39,7 +39,7 @@ COLUMNS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
 
 class TumParser(Parser):
     name = "tum"
-    version = "3"
+    version = "4"  # 4: headings about the conf's up axis
     description = "TUM format: 'timestamp tx ty tz qx qy qz qw' per line (seconds, metres, unit quaternion)"
     dataset = "TUM"
     path_keywords = ("tum",)
@@ -83,18 +83,18 @@ class TumParser(Parser):
             timestamps_s=table[:, 0],
             positions_xyz_m=table[:, 1:4],
             orientations_wxyz=wxyz,
-            headings_deg=headings_from_wxyz(wxyz),
+            headings_deg=headings_from_wxyz(wxyz, conf["up_axis"]),
             indices=rows,
             meta=TrajectoryMeta(dataset=self.dataset, parser=self.name, parser_version=self.version,
                                 source_files=(str(path),), frame=f"file's world frame (up {conf['up_axis']})",
-                                pose_source="trajectory file rows", notes=notes),
+                                pose_source="trajectory file rows", notes=notes, up_axis=conf["up_axis"]),
         )
 
 
-def headings_from_wxyz(wxyz: np.ndarray) -> np.ndarray:
-    """(N,) headings in degrees [0, 360), clockwise from world +y, of the x axis of (N, 4) body-to-world
-    quaternions (see the module docstring)."""
-    return np.mod(90.0 - yaw_deg_from_wxyz(wxyz), 360.0)
+def headings_from_wxyz(wxyz: np.ndarray, up_axis: str = "+z") -> np.ndarray:
+    """(N,) headings in degrees [0, 360) of (N, 4) body-to-world quaternions about ``up_axis`` (see the
+    module docstring; EuRoC's z-up world uses the default)."""
+    return headings_deg_about(wxyz, up_axis)
 
 
 def register(registry: Registry) -> None:

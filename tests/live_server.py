@@ -60,8 +60,8 @@ def live_server(settings: dict[str, Any], *, boom: bool = False, timeout_s: floa
         deadline = time.monotonic() + timeout_s
         while True:
             try:
-                if httpx.get(f"http://127.0.0.1:{port}/api/parsers", timeout=2.0).status_code == 200:
-                    break
+                if httpx.get(f"http://127.0.0.1:{port}/api/parsers", timeout=2.0).status_code in (200, 401):
+                    break  # 401: up, with accounts on
             except httpx.TransportError:
                 pass
             if process.poll() is not None or time.monotonic() > deadline:

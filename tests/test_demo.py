@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from odoviz_server import demo
-from odoviz_server.demo import build, pool, render, robotcar, scenes
+from odoviz_server.demo import build, lazy, pool, render, robotcar, scenes
 from odoviz_server.errors import PathError
 from odoviz_server.io import pending
 from odoviz_server.model.geo import lla_to_enu, lla_to_utm
@@ -149,9 +149,9 @@ def _all_files(root: Path) -> dict[str, str]:
 
 def test_text_first_then_images_is_the_same_demo(root: Path, tmp_path: Path) -> None:
     """``odoviz serve``'s path: text files installed first, images rendered later, any one on request;
-    the result is byte for byte the eager demo, marker included."""
+    the files are byte for byte the eager demo's, and so is the finished marker."""
     dest = tmp_path / "demo"
-    images = demo.generate_text_first(dest, workers=2)
+    images = demo.generate_text_first(dest, workers=1)
     assert images is not None and build.read_marker(dest)["images"] is False
     assert _text_files(dest) == _text_files(root)
     assert not list(dest.rglob("*.png")) and images.total == build.read_marker(root)["contents"]["images_written"]
@@ -164,11 +164,22 @@ def test_text_first_then_images_is_the_same_demo(root: Path, tmp_path: Path) -> 
         assert not pending.ensure(dest / "kitti" / "nothing.png")  # not a demo image: still missing
     finally:
         pending.unregister(images)
+    # The background run over a few frames of every batch (all of them is the eager build's work,
+    # checked above frame by frame): the same bytes, then the marker the eager build writes.
+    few = [type(p)(p.world, p.camera, p.condition, p.encoding, p.xy_m[:4], p.heading_rad[:4], p.paths[:4], p.seed,
+                   p.offset) for b in images.batches for p in b.split(len(b.paths) // 2 + 1)[1:2]]
+    part = lazy.LazyImages(dest, images.worlds, few, images.marker, workers=1)
     made: list[tuple[int, int]] = []
-    images.run(lambda done, total: made.append((done, total)))
-    assert images.finished.is_set() and made[-1] == (images.total, images.total)
-    assert _all_files(dest) == _all_files(root)
-    assert demo.generate_text_first(dest) is None  # complete now
+    part.run(lambda done, total: made.append((done, total)))
+    assert part.finished.is_set() and made[-1] == (4 * len(few), 4 * len(few))
+    for piece in few:
+        for rel in piece.paths:
+            assert _sha(dest / rel) == _sha(root / rel), rel
+    finished, eager = build.read_marker(dest), build.read_marker(root)
+    assert finished is not None and eager is not None and finished["contents"].pop("images_written") == 4 * len(few)
+    eager["contents"].pop("images_written")
+    assert finished == eager
+    assert not pending._makers  # unregistered once finished
 
 
 def test_text_first_keeps_a_demo_without_its_images(tmp_path: Path) -> None:

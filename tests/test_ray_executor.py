@@ -100,6 +100,7 @@ def test_device_resources_and_settings() -> None:
 
     htmap = HTMapKind()
     assert htmap.resources_for(htmap.parse_params({})) == Resources(cpus=1) and HTMapKind.idempotent
+    assert htmap.describe()["resources"] == {"cpus": 1, "gpus": 0, "memory_mb": None, "gpu_if_available": False}
 
 
 def test_torch_kinds_ask_for_a_gpu_by_their_device() -> None:

@@ -34,6 +34,7 @@ from odoviz_server.auth import (
     AuthGate,
     AuthModeError,
     LoginFailed,
+    LoginThrottled,
     User,
     UserStore,
     resolve_mode,
@@ -186,9 +187,10 @@ def safe_next(target: str | None) -> str:
     return "/" if parts.scheme or parts.netloc else target
 
 
-def render_login(message: str = "", next_path: str = "/", status_code: int = 200) -> HTMLResponse:
+def render_login(message: str = "", next_path: str = "/", status_code: int = 200,
+                 headers: dict[str, str] | None = None) -> HTMLResponse:
     page = _login_page().replace("{{message}}", html.escape(message)).replace("{{next}}", html.escape(next_path))
-    return HTMLResponse(page, status_code=status_code, headers={"Cache-Control": "no-store"})
+    return HTMLResponse(page, status_code=status_code, headers={"Cache-Control": "no-store", **(headers or {})})
 
 
 @router.get("/login", include_in_schema=False)
@@ -210,6 +212,8 @@ _LOGIN_BODY = {"content": {
 
 @router.post("/api/auth/login", openapi_extra={"requestBody": _LOGIN_BODY},
              responses={401: {"description": "wrong user name or password"},
+                        429: {"description": "too many failed logins for the name or address (LoginThrottled; "
+                                             "Retry-After)"},
                         409: {"description": "the server runs without accounts"}, 422: {"description": "bad body"}})
 async def login(request: Request) -> Response:
     """Log in with a user name and password; sets the session cookie (HttpOnly, SameSite=Lax,
@@ -221,12 +225,21 @@ async def login(request: Request) -> Response:
     if gate.mode == "none" or gate.store is None:
         raise AuthModeError("this server runs without accounts (auth none): there is nothing to log in to")
     next_path = safe_next(fields.get("next"))
+    name, address = fields["username"], request.client.host if request.client else None
     try:
-        user = await run_in_threadpool(gate.store.authenticate, fields["username"], fields["password"])
+        gate.login_limiter.attempt(name, address)  # before the hash: a refused guess costs no argon2
+        user = await run_in_threadpool(gate.store.authenticate, name, fields["password"])
+    except LoginThrottled as e:
+        log.warning("login: throttled %r from %s (%d s)", name[:64], address, e.retry_after)
+        headers = {"Retry-After": str(e.retry_after)}
+        if form:
+            return render_login(e.message, next_path, status_code=429, headers=headers)
+        return JSONResponse(e.to_dict(), status_code=429, headers=headers)
     except LoginFailed as e:
         if form:
             return render_login(e.message, next_path, status_code=401)
         raise
+    gate.login_limiter.succeeded(user.name)
     sid = gate.store.create_session(user.name)
     answer: Response
     if form:

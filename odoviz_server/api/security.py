@@ -2,13 +2,14 @@
 
 Two pure ASGI middlewares (docs/deploy.md says what each protects):
 
-* :class:`HostOriginMiddleware` (the first middleware added with ``add_middleware`` to run): a ``Host`` not in ``settings.allowed_hosts`` gets
-  400 ``{"error": "InvalidHost"}`` (DNS rebinding: a page of ``attacker.example`` re-pointed at the
-  server still sends ``Host: attacker.example``); a websocket handshake or a POST/PUT/PATCH/DELETE
-  whose ``Origin`` is neither the server itself nor in ``settings.allowed_origins``, or that a browser
-  marks ``Sec-Fetch-Site: cross-site``, gets 403 ``{"error": "CrossOriginRequest"}`` (CSRF against a
-  logged-in browser). A request without ``Origin`` (the CLI, curl, scripts) passes: browsers always
-  send it on these requests. Every HTTP answer gets the security headers (:func:`security_headers`).
+* :class:`HostOriginMiddleware` (the first of the ``add_middleware`` ones to run): a ``Host`` not
+  in ``settings.allowed_hosts`` gets 400 ``{"error": "InvalidHost"}`` (DNS rebinding: a page of
+  ``attacker.example`` re-pointed at the server still sends ``Host: attacker.example``); a
+  websocket handshake or a POST/PUT/PATCH/DELETE whose ``Origin`` is neither the server itself nor
+  in ``settings.allowed_origins``, or that a browser marks ``Sec-Fetch-Site: cross-site``, gets 403
+  ``{"error": "CrossOriginRequest"}`` (CSRF against a logged-in browser). A request without
+  ``Origin`` (the CLI, curl, scripts) passes: browsers always send it on these requests. Every
+  HTTP answer gets the security headers (:func:`security_headers`).
 * :class:`RateLimitMiddleware` (inside the accounts layer, so ``request.state.user`` is set when it
   runs): the expensive routes (:data:`RATE_LIMITED`) count requests per user, or per client address
   without accounts, in a moving window (the ``limits`` package, in memory: one process); over the

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from odoviz_server.auth.errors import AuthenticationRequired
+from odoviz_server.auth.login_limit import LoginLimiter
 from odoviz_server.auth.mode import AuthMode
 from odoviz_server.auth.store import User, UserStore
 
@@ -29,11 +30,13 @@ class AuthGate:
         mode: ``"none"`` (nobody is identified, everything is allowed) or ``"password"``.
         store: the user store (required in ``password`` mode).
         trusted_proxies: client addresses whose ``X-Forwarded-Proto`` is believed.
+        login_limiter: the budgets of login attempts per user name and client address.
     """
 
     mode: AuthMode
     store: UserStore | None = None
     trusted_proxies: frozenset[str] = field(default_factory=frozenset)
+    login_limiter: LoginLimiter = field(default_factory=LoginLimiter)
 
     def __post_init__(self) -> None:
         if self.mode == "password" and self.store is None:

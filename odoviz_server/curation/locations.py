@@ -35,19 +35,20 @@ ImagePathFn = Callable[[int, int], str | None]
 
 # -- locations (docs/methods.md §4) --------------------------------------------------------------
 def discretise(reference: Trajectory, d_loc_m: float = 1.0, theta_loc_deg: float = 15.0,
-               ground_axes: tuple[int, int] = (0, 1)) -> np.ndarray:
+               ground_axes: tuple[int, int] | None = None) -> np.ndarray:
     """Location id of every pose of ``reference``.
 
     Args:
         reference: the reference traversal.
         d_loc_m: distance threshold d_loc, metres (≥ 0; ∞ = never by distance).
         theta_loc_deg: heading-change threshold θ_loc, degrees (≥ 0; ∞ = never by angle).
-        ground_axes: ground-plane axes when the trajectory has no GPS (KITTI: ``(0, 2)``).
+        ground_axes: ground-plane axes when the trajectory has no GPS (KITTI: ``(0, 2)``); None (the
+            default): the trajectory's ``meta.ground_axes``.
     Returns:
         (N,) int64: 0, 1, … along the valid poses (non-decreasing), −1 for invalid poses.
     """
     check_location_thresholds(d_loc_m, theta_loc_deg)
-    steps = steps_of(reference, ground_axes)
+    steps = steps_of(reference, reference.meta.ground_axes if ground_axes is None else ground_axes)
     ids = np.full(len(reference), -1, np.int64)
     ids[steps.poses] = location_steps(steps, d_loc_m, theta_loc_deg)
     return ids

@@ -7,9 +7,10 @@ poses) find the pose ``y`` of a *target* trajectory with the least loss (Eq. 3.1
     β*   = β·θ_acc / τ_βθ  if θ_acc > τ_βθ, else β.
 
 * ``Δd`` (metres): the haversine distance (R = 6,378,137 m) when both trajectories have GPS;
-  the ground-plane Euclidean distance (``ground_axes`` of ``positions_xyz_m``) when neither has,
-  which is only meaningful if both are in one frame (e.g. ENU about the same ``origin_lla``, or one
-  KITTI sequence against itself): nothing can check that. One with GPS and one without: ConfError.
+  the ground-plane Euclidean distance (``ground_axes`` of ``positions_xyz_m``: the reference's
+  ``meta.ground_axes`` unless given) when neither has, which is only meaningful if both are in one
+  frame (e.g. ENU about the same ``origin_lla``, or one KITTI sequence against itself): nothing can
+  check that, beyond refusing targets whose declared ground plane differs. One with GPS and one without: ConfError.
 * ``Δθ``: the absolute wrapped heading difference in [0°, 180°]; the loss uses it normalised by
   180° (the original divided by π), so β = 12 weighs a 180° mismatch as 12 m. Where either trajectory
   has no headings, Δθ = 0 (distance-only matching) and ``delta_deg`` reports that 0.
@@ -468,7 +469,7 @@ def _one_to_one(best: _Best) -> np.ndarray:
 
 # -- public API -------------------------------------------------------------------------------
 def match_poses(reference: Trajectory, queries: np.ndarray, target: Trajectory,
-                params: MatchParams = MatchParams(), ground_axes: tuple[int, int] = (0, 1),
+                params: MatchParams = MatchParams(), ground_axes: tuple[int, int] | None = None,
                 progress: Progress | None = None) -> Matches:
     """Match the query poses of ``reference`` to the poses of ``target`` (Eq. 3.1; module docstring).
 
@@ -478,19 +479,21 @@ def match_poses(reference: Trajectory, queries: np.ndarray, target: Trajectory,
         target: the traversal to find matches in.
         params: Eq. 3.1's weights and thresholds.
         ground_axes: the ground plane of ``positions_xyz_m`` (KITTI: ``(0, 2)``), used for Δd without
-            GPS and for θ_acc's distances along a reference without GPS.
+            GPS and for θ_acc's distances along a reference without GPS. None (the default): the
+            reference's ``meta.ground_axes``, which each target without GPS must share.
         progress: optional callback ``(fraction, message)``.
     Returns:
         :class:`Matches` of length Q.
     Raises:
-        ConfError: bad params or queries; GPS on one side only; a target without valid poses;
+        ConfError: bad params or queries; GPS on one side only; a target without valid poses; a
+            target without GPS whose ground plane differs from the reference's (``ground_axes`` None);
             traversals whose usable poses never come within ``radius_m`` of each other.
     """
     return match_traversals(reference, queries, [target], params, ground_axes, progress)[0]
 
 
 def match_traversals(reference: Trajectory, queries: np.ndarray, targets: Sequence[Trajectory],
-                     params: MatchParams = MatchParams(), ground_axes: tuple[int, int] = (0, 1),
+                     params: MatchParams = MatchParams(), ground_axes: tuple[int, int] | None = None,
                      progress: Progress | None = None) -> list[Matches]:
     """:func:`match_poses` of the same queries against each of ``targets`` (β* computed once).
 
@@ -500,6 +503,10 @@ def match_traversals(reference: Trajectory, queries: np.ndarray, targets: Sequen
     if not isinstance(params, MatchParams):
         raise ConfError(f"matching: params must be MatchParams, got {type(params).__name__}")
     q = check_positions(queries, len(reference), "matching: queries")
+    if ground_axes is None:
+        ground_axes = reference.meta.ground_axes
+        for target in targets:
+            _check_same_plane(reference, target)
     beta_star = _beta_star(reference, q, params, ground_axes)
     out = []
     for n, target in enumerate(targets):
@@ -509,6 +516,17 @@ def match_traversals(reference: Trajectory, queries: np.ndarray, targets: Sequen
 
         out.append(_match_one(reference, q, beta_star, target, params, ground_axes, report))
     return out
+
+
+def _check_same_plane(reference: Trajectory, target: Trajectory) -> None:
+    """ConfError when ``target`` is matched on positions (neither has GPS) in another ground plane
+    (GPS on one side only is refused by :func:`_uses_gps`, with its own message)."""
+    if reference.has_gps or target.has_gps or reference.meta.ground_axes == target.meta.ground_axes:
+        return
+    planes = ["-".join("xyz"[a] for a in t.meta.ground_axes) for t in (reference, target)]
+    raise ConfError(f"matching: {_name(reference, target)} has ground plane {planes[0]} (up {reference.meta.up_axis}) "
+                    f"but {_name(target, reference)} has {planes[1]} (up {target.meta.up_axis}): "
+                    "positions in different frames cannot be matched")
 
 
 def _match_one(reference: Trajectory, q: np.ndarray, beta_star: np.ndarray, target: Trajectory,

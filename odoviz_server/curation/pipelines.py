@@ -57,7 +57,7 @@ def sample(traversal: Traversal, every_m: float | None = None, every_deg: float 
     tau_d = defaults.every_m if every_m is None else every_m
     tau_theta = defaults.every_deg if every_deg is None else every_deg
     if steps is None:
-        steps = steps_of(traversal.trajectory, traversal.parser.ground_axes)
+        steps = steps_of(traversal.trajectory)
     return Sampled(sample_steps(steps, tau_d, tau_theta), tau_d, tau_theta)
 
 
@@ -70,7 +70,7 @@ def match(reference: Traversal, queries: np.ndarray, targets: Sequence[Traversal
           progress: Progress = no_progress) -> list[Matches]:
     """Eq. 3.1 correspondences of the ``queries`` (positions in the reference) in each target."""
     return match_traversals(reference.trajectory, queries, [t.trajectory for t in targets], params,
-                            reference.parser.ground_axes, progress)
+                            progress=progress)
 
 
 def correspondences_export(reference: Traversal, targets: Sequence[Traversal], matches: Sequence[Matches],
@@ -99,7 +99,7 @@ def locations(reference: Traversal, targets: Sequence[Traversal], *, d_loc_m: fl
     (docs/methods.md §4), group them into classes, and build the location-classes export record."""
     check_count("g_minus", g_minus, 0)
     params = params or MatchParams()
-    ids = discretise(reference.trajectory, d_loc_m, theta_loc_deg, reference.parser.ground_axes)
+    ids = discretise(reference.trajectory, d_loc_m, theta_loc_deg)
     dense = match(reference, np.flatnonzero(reference.trajectory.valid), targets, params, progress)
     traversals = [reference, *targets]
     cameras = [default_camera(t, camera) for t in traversals]
@@ -126,7 +126,7 @@ def cached_steps(memo: Memo, loaded: LoadedTrajectory) -> Steps:
     callers without the server's memo (CLI, jobs) share them too; ``memo`` stays in the signature
     for the callers that pass it."""
     del memo
-    return steps_of(loaded.trajectory, loaded.parser.ground_axes)
+    return steps_of(loaded.trajectory)
 
 
 def sampled(memo: Memo, loaded: LoadedTrajectory, sampling: Sampling) -> Sampled:

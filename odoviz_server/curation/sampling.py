@@ -49,14 +49,17 @@ class Steps:
         return len(self.poses)
 
 
-def steps_of(trajectory: Trajectory, ground_axes: tuple[int, int] = (0, 1)) -> Steps:
+def steps_of(trajectory: Trajectory, ground_axes: tuple[int, int] | None = None) -> Steps:
     """The :class:`Steps` of ``trajectory``'s valid poses, computed once per trajectory object and
     ``ground_axes`` and then kept with it.
 
     Distances are haversine on GPS where the trajectory has it, ground-plane Euclidean otherwise
-    (``ground_axes``: KITTI's ground plane is x–z, ``(0, 2)``). Heading changes wrap at 360°; a
+    (``ground_axes``, by default the trajectory's ``meta.ground_axes``: KITTI's ground plane is x–z,
+    ``(0, 2)``). Heading changes wrap at 360°; a
     trajectory without headings never triggers on angle.
     """
+    if ground_axes is None:
+        ground_axes = trajectory.meta.ground_axes
     axes = (int(ground_axes[0]), int(ground_axes[1]))
     return trajectory.derived(("sampling.steps", axes), lambda: _compute_steps(trajectory, axes))
 
@@ -130,7 +133,7 @@ def _walk(steps: Steps, every_m: float, every_deg: float) -> list[int]:
 
 
 def adaptive_sample(trajectory: Trajectory, every_m: float, every_deg: float = math.inf,
-                    ground_axes: tuple[int, int] = (0, 1)) -> np.ndarray:
+                    ground_axes: tuple[int, int] | None = None) -> np.ndarray:
     """Adaptive sampling of ``trajectory`` (uniform when ``every_deg`` is ∞); see the module docstring.
 
     Returns:

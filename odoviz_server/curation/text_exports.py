@@ -46,8 +46,6 @@ SUFFIXES = {"json": ".json", "tum": ".tum", "kitti": ".txt", "csv": ".csv"}
 #: The part of a KITTI times file's name after the poses file's stem (our KITTI parser finds it there).
 TIMES_PART = "_times"
 SIDES = ("reference", "target")
-#: How parsers declare orientations given in NED beside ENU positions, in ``meta.frame``.
-NED_MARK = "to local NED"
 #: The rotation taking NED coordinates to ENU ((n, e, d) -> (e, n, -u)): 180° about (1, 1, 0)/√2.
 NED_TO_ENU_WXYZ = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5), 0.0])
 
@@ -106,10 +104,12 @@ def export_orientations(traj: Trajectory) -> tuple[np.ndarray, str]:
     of 90° − h about z that takes the body's forward x axis onto the direction of travel. Rotations
     given against true north (NED orientations, headings) are then turned by :func:`frame_yaw_rad`
     onto the positions' own axes (e.g. a UTM grid, whose north is not true north).
+    Which orientations are body-to-NED is the parser's declaration ``meta.orientation_frame``
+    (``"ned"``), not the ``meta.frame`` text, which is for people.
     """
     n = len(traj)
     if traj.orientations_wxyz is not None:
-        if traj.meta.origin_lla is not None and NED_MARK in traj.meta.frame:
+        if traj.meta.orientation_frame == "ned":
             # ENU positions with body-to-NED orientations (RobotCar INS, St Lucia): a TUM/KITTI pose
             # needs both in one frame. NED -> ENU swaps north and east and flips down.
             enu = quat_multiply(NED_TO_ENU_WXYZ, traj.orientations_wxyz)

@@ -278,12 +278,22 @@ def require_complete_last_line(path: Path, data: bytes, *, delimiter: str | None
         raise ParseError(path, f"the last line has {len(fields)} fields where the lines above have {len(above[-1])}, "
                          "and the file ends without a newline: it looks cut short (truncated)", line=number)
     col = len(fields) - 1
-    shapes = {_number_shape(f[col]) for f in above if len(f) > col}
-    if len(shapes) == 1 and _number_shape(fields[col]) != next(iter(shapes)):
+    column = [f[col] for f in above if len(f) > col]
+    shapes = {_number_shape(value) for value in column}
+    if len(shapes) == 1 and _cut_short(_number_shape(fields[col]), next(iter(shapes))):
         field = names[col] if names is not None and col < len(names) else f"column {col + 1}"
         raise ParseError(path, f"the last number {fields[col][:40]!r} is written shorter than this column is on "
-                         f"every line above (e.g. {above[-1][col][:40]!r}), and the file ends without a newline: "
+                         f"every line above (e.g. {column[-1][:40]!r}), and the file ends without a newline: "
                          "it looks cut short (truncated)", line=number, field=field)
+
+
+def _cut_short(last: tuple[int, bool, int], column: tuple[int, bool, int]) -> bool:
+    """Whether a number of shape ``last`` is what a cut leaves of one written as ``column`` (fewer
+    decimals, a lost exponent, fewer exponent digits); a longer number is not a cut."""
+    (decimals, has_exponent, exponent_digits), (want_decimals, want_exponent, want_digits) = last, column
+    if want_exponent:
+        return not has_exponent or decimals < want_decimals or exponent_digits < want_digits
+    return not has_exponent and decimals < want_decimals
 
 
 def _number_shape(text: str) -> tuple[int, bool, int]:

@@ -301,7 +301,8 @@ class JobKind:
         return {"name": self.name, "description": self.description, "params_schema": self.params_schema(),
                 "inputs": [spec.to_dict() for spec in self.inputs], "requires_extra": extra,
                 "available": extra is None or missing_extra_module(extra) is None,
-                "job_refs": [ref.to_dict() for ref in self.job_refs]}
+                "job_refs": [ref.to_dict() for ref in self.job_refs],
+                "resources": self.resources.to_dict(), "idempotent": self.idempotent}
 
     def run(self, params: Any, inputs: dict[str, Path], workdir: Path, reporter: Reporter) -> dict[str, Any]:
         """Do the work in ``workdir`` (an empty folder that becomes the result on success).

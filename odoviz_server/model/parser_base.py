@@ -14,7 +14,8 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
+from functools import wraps
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -22,6 +23,10 @@ from odoviz_server.errors import ConfError
 from odoviz_server.io.confined import UNCONFINED, ConfinedFiles
 from odoviz_server.model.thresholds import threshold_to_json
 from odoviz_server.model.trajectory import Trajectory
+from odoviz_server.model.up_axis import UP_AXES, ground_axes_for
+
+__all__ = ["UP_AXES", "Offsets", "Parser", "ParserInfo", "Progress", "SamplingDefaults", "ground_axes_for",
+           "no_progress"]
 
 #: Progress callback: fraction done in [0, 1] and a short message.
 Progress = Callable[[float, str], None]
@@ -134,6 +139,11 @@ class Parser(ABC):
             elif tuple(sorted(cls.ground_axes)) != derived:
                 raise TypeError(f"parser {cls.__name__}: ground_axes {cls.ground_axes} contradict up_axis "
                                 f"{cls.up_axis!r}")
+        if "load" in cls.__dict__:
+            # Every trajectory carries the up axis it was loaded with (the conf's for TUM), so that
+            # sampling, matching, locations and headings read it from the trajectory, not the class;
+            # wrapping here covers plugin parsers too, without each load() having to remember it.
+            cls.load = _with_frame_axes(cls.load)  # type: ignore[method-assign]
 
     def __init__(self, files: ConfinedFiles | None = None) -> None:
         if files is not None:
@@ -221,6 +231,16 @@ class Parser(ABC):
         return cls.up_axis
 
     @classmethod
+    def frame_axes(cls, trajectory: Trajectory, conf: Mapping[str, Any] | None) -> Trajectory:
+        """``trajectory`` with ``meta.up_axis`` and ``meta.ground_axes`` those of ``conf``
+        (:meth:`up_axis_for`, :meth:`ground_axes_of`); the same object when they already are."""
+        up, axes = cls.up_axis_for(conf), cls.ground_axes_of(conf)
+        meta = trajectory.meta
+        if meta.up_axis == up and meta.ground_axes == axes:
+            return trajectory
+        return trajectory.replace(meta=replace(meta, up_axis=up, ground_axes=axes))
+
+    @classmethod
     def ground_axes_of(cls, conf: Mapping[str, Any] | None) -> tuple[int, int]:
         """The ground-plane axes of a file loaded with ``conf`` (see :meth:`up_axis_for`); a parser
         that set only :attr:`ground_axes` keeps them."""
@@ -246,23 +266,17 @@ class Parser(ABC):
         )
 
 
-#: The up axes a frame may declare: a sign and an axis (the sign says which way is up; the ground plane
-#: is the other two axes either way).
-UP_AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
+def _with_frame_axes(load: Callable[..., Trajectory]) -> Callable[..., Trajectory]:
+    """``load`` whose result gets the up axis and ground plane of its conf (:meth:`Parser.frame_axes`)."""
+    if getattr(load, "_sets_frame_axes", False):  # a subclass's load already wrapped, inherited as is
+        return load
 
+    @wraps(load)
+    def wrapper(self: Parser, path: Path, conf: Mapping[str, Any], progress: Progress = no_progress) -> Trajectory:
+        return type(self).frame_axes(load(self, path, conf, progress), conf)
 
-def ground_axes_for(up_axis: str) -> tuple[int, int]:
-    """The (sorted) position axes spanning the ground plane of a frame whose up axis is ``up_axis``
-    (one of :data:`UP_AXES`): ``"+z"`` -> ``(0, 1)`` (x-y), ``"-y"`` -> ``(0, 2)`` (x-z).
-
-    Raises:
-        ConfError: ``up_axis`` is not one of :data:`UP_AXES`.
-    """
-    if up_axis not in UP_AXES:
-        raise ConfError(f"up axis must be one of {', '.join(UP_AXES)}, got {up_axis!r}")
-    up = "xyz".index(up_axis[1])
-    first, second = (a for a in range(3) if a != up)
-    return first, second
+    wrapper._sets_frame_axes = True  # type: ignore[attr-defined]
+    return wrapper
 
 
 def _coerce(parser: str, key: str, default: Any, value: Any) -> Any:

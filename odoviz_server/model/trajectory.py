@@ -25,8 +25,12 @@ from typing import Any, TypeVar
 import numpy as np
 
 from odoviz_server.errors import ConfError, OdovizError
+from odoviz_server.model.up_axis import check_up_axis, ground_axes_for
 
 T = TypeVar("T")
+
+#: Values of ``TrajectoryMeta.orientation_frame``.
+ORIENTATION_FRAMES = ("frame", "ned")
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,16 @@ class TrajectoryMeta:
         origin_lla: (lat, lon, alt) of the local frame's origin, when positions come from GPS.
         pose_source: what one pose is: ``"image timestamps"`` or ``"INS/GPS records"`` etc.
         notes: free-form facts worth showing (e.g. how many image timestamps fell outside the INS span).
+        up_axis: the frame's up axis, one of ``up_axis.UP_AXES`` (``"+z"`` ENU, ``"-y"`` camera frame).
+            The parser's declaration, or the conf's for formats whose frame the file does not state
+            (``Parser.up_axis_for``); ``Parser.load`` sets it on every trajectory it returns.
+        ground_axes: the two (sorted) position axes spanning the ground plane, which sampling,
+            matching, locations and ground-plane lengths measure in: the axes other than the up
+            axis unless given (a parser that declared only ``ground_axes``).
+        orientation_frame: what ``orientations_wxyz`` rotate into: ``"frame"`` (the positions'
+            frame, the default) or ``"ned"`` (local north-east-down about ``origin_lla``, true north,
+            beside ENU or UTM positions: RobotCar INS, St Lucia). ``frame`` says it for people;
+            code reads this field.
     """
 
     dataset: str
@@ -66,6 +80,20 @@ class TrajectoryMeta:
     origin_lla: tuple[float, float, float] | None = None
     pose_source: str = "records"
     notes: tuple[str, ...] = ()
+    up_axis: str = "+z"
+    # None means "the axes other than up_axis"; __post_init__ fills it in, so readers see a tuple.
+    ground_axes: tuple[int, int] = None  # type: ignore[assignment]
+    orientation_frame: str = "frame"
+
+    def __post_init__(self) -> None:
+        up = check_up_axis(self.up_axis)
+        axes = ground_axes_for(up) if self.ground_axes is None else tuple(int(a) for a in self.ground_axes)
+        if len(axes) != 2 or len(set(axes)) != 2 or not set(axes) <= {0, 1, 2}:
+            raise OdovizError(f"trajectory meta: ground_axes must be two different axes of 0, 1, 2, got {axes}")
+        object.__setattr__(self, "ground_axes", tuple(sorted(axes)))  # JSON (the disk cache) gives a list
+        if self.orientation_frame not in ORIENTATION_FRAMES:
+            raise OdovizError(f"trajectory meta: orientation_frame must be one of {', '.join(ORIENTATION_FRAMES)}, "
+                              f"got {self.orientation_frame!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -5,8 +5,9 @@ size and modification time, the parser's name and version, and the resolved conf
 its disk cache entry, so a restarted server (or the CLI) finds what an earlier one parsed.
 
 Disk entries are single uncompressed ``.npz`` files (``allow_pickle=False``: nothing in them can run
-code) holding every Trajectory array plus a JSON meta record; they are written to a temp file and
-renamed into place, so a reader never sees half an entry. An entry that cannot be read back exactly is
+code) holding every Trajectory array plus a JSON meta record (format and reopen speed in
+``cache_entry.py``: arrays memory-mapped, image names rebuilt from their timestamps, a cheap sum
+per array); they are written to a temp file and renamed into place, so a reader never sees half an entry. An entry that cannot be read back exactly is
 deleted and the file parsed again. Concurrent opens of one key parse once: a per-key thread lock
 serialises threads of this process and an ``fcntl`` lock on ``<key>.lock`` serialises processes.
 
@@ -37,12 +38,12 @@ from typing import Any, Protocol
 import numpy as np
 
 from odoviz_server.errors import ConfError, NotFoundError, OdovizError, PathError
-from odoviz_server.io.atomic import atomic_file
 from odoviz_server.io.confined import UNCONFINED, ConfinedFiles
+from odoviz_server.model.cache_entry import read_entry, write_entry
 from odoviz_server.model.limits import InputLimits, trajectory_nbytes
 from odoviz_server.model.parser_base import Parser, Progress, no_progress
 from odoviz_server.model.summary import summarize
-from odoviz_server.model.trajectory import PointCloud, Trajectory, TrajectoryMeta
+from odoviz_server.model.trajectory import Trajectory
 from odoviz_server.paths import relative_to_root
 from odoviz_server.settings import DEFAULT_MEMORY_TRAJECTORY_BYTES
 
@@ -62,13 +63,7 @@ class ParserLookup(Protocol):
 
     def detect(self, path: Path) -> type[Parser]: ...
 
-#: Bump when the layout of cache entries changes; older entries are then rebuilt.
-CACHE_FORMAT = 2  # 2: summaries carry 3D and ground-plane path lengths
-META_ENTRY = "__meta__"
 _NPY_HEADER_MAX = 1 << 16  # numpy keeps .npy headers far below this
-#: Trajectory arrays stored under their own names; None-able ones are simply absent when None.
-ARRAY_FIELDS = ("timestamps_s", "positions_xyz_m", "timestamps_us", "orientations_wxyz", "headings_deg",
-                "gps_lla", "valid", "indices")
 
 
 @dataclass(frozen=True, eq=False)
@@ -362,25 +357,8 @@ def _plain(value: Any) -> Any:
 
 # -- disk format ---------------------------------------------------------------------------------
 
-def write_entry(target: Path, key: str, trajectory: Trajectory, summary: dict[str, Any]) -> None:
-    """Write ``trajectory`` (every field) and its ``summary`` to ``target`` atomically."""
-    arrays, meta = _to_arrays(trajectory)
-    meta.update(format=CACHE_FORMAT, key=key, summary=summary)
-    arrays[META_ENTRY] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    with atomic_file(target, fsync=True) as f:
-        np.savez(f, allow_pickle=False, **arrays)
-
-
-def read_entry(source: Path, key: str) -> tuple[Trajectory, dict[str, Any]]:
-    """The trajectory and summary stored in ``source``; raises on anything unexpected."""
-    with open(source, "rb") as f:
-        blob = f.read()
-    arrays = read_npz(blob)
-    meta = json.loads(arrays.pop(META_ENTRY).tobytes().decode())
-    if meta.get("format") != CACHE_FORMAT or meta.get("key") != key:
-        raise OdovizError(f"cache entry {source.name} has format {meta.get('format')} for key {meta.get('key')}")
-    return _from_arrays(arrays, meta), meta["summary"]
-
+# The entry format (write_entry / read_entry: aligned, memory-mapped, checksummed) is in
+# odoviz_server/model/cache_entry.py. read_npz reads any uncompressed .npz held in memory.
 
 def read_npz(blob: bytes) -> dict[str, np.ndarray]:
     """The arrays of an uncompressed ``.npz`` held in ``blob``, as read-only views into it (no copies).
@@ -420,35 +398,6 @@ def _npy_view(blob: bytes, start: int, size: int) -> np.ndarray:
         raise OdovizError("array data runs past the end of its member")
     flat = np.frombuffer(blob, dtype=dtype, count=count, offset=offset)
     return flat.reshape(shape, order="F" if fortran else "C")
-
-
-def _to_arrays(t: Trajectory) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Every array of ``t`` under a zip-safe name, and the JSON meta that rebuilds the rest."""
-    arrays = {name: getattr(t, name) for name in ARRAY_FIELDS if getattr(t, name) is not None}
-    cameras = list(t.images)
-    # Camera names may hold any character; entries are numbered and the names kept in the meta.
-    arrays.update({f"image_{i}": t.images[cam] for i, cam in enumerate(cameras)})
-    if t.point_cloud is not None:
-        arrays["point_cloud_xyz_m"] = t.point_cloud.xyz_m
-        arrays["point_cloud_rgb"] = t.point_cloud.rgb
-    return arrays, {"meta": t.meta.to_dict(), "cameras": cameras, "n": len(t)}
-
-
-def _from_arrays(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Trajectory:
-    """Inverse of :func:`_to_arrays`; the Trajectory constructor re-validates every shape."""
-    m = meta["meta"]
-    origin = m.get("origin_lla")
-    traj_meta = TrajectoryMeta(**{**m, "source_files": tuple(m["source_files"]), "notes": tuple(m["notes"]),
-                                  "origin_lla": tuple(origin) if origin is not None else None})
-    cloud = None
-    if "point_cloud_xyz_m" in arrays:
-        cloud = PointCloud(xyz_m=arrays["point_cloud_xyz_m"], rgb=arrays["point_cloud_rgb"])
-    images = {cam: arrays[f"image_{i}"] for i, cam in enumerate(meta["cameras"])}
-    fields = {name: arrays.get(name) for name in ARRAY_FIELDS}
-    trajectory = Trajectory(meta=traj_meta, images=images, point_cloud=cloud, **fields)  # type: ignore[arg-type]
-    if len(trajectory) != meta["n"]:
-        raise OdovizError(f"cache entry holds {len(trajectory)} poses, its meta says {meta['n']}")
-    return trajectory
 
 
 __all__ = ["LoadedTrajectory", "SourceStamp", "TrajectoryStore", "bind_parser", "cache_key", "read_entry", "stamp",

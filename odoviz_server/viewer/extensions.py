@@ -31,6 +31,7 @@ logger = logging.getLogger(__name__)
 if TYPE_CHECKING:
     from viser import GuiApi, SceneApi
 
+    from odoviz_server.auth import User
     from odoviz_server.jobs.runner import JobRunner
     from odoviz_server.model.memo import Memo
     from odoviz_server.model.trajectory_store import TrajectoryStore
@@ -61,7 +62,11 @@ class PanelContext:
         activate: ``activate(label)`` makes a loaded trajectory the active one.
         resample: ``resample(every_m, every_deg)`` samples the active trajectory as the Sampling
             folder does.
-        jobs: the app's job runner (``odoviz_server.jobs.JobRunner``), or None where there is none.
+        jobs: the app's job runner (``odoviz_server.jobs.JobRunner``) as this tab's user sees it, or
+            None where there is none: ``jobs.submit`` records the user as the job's submitter and
+            ``jobs.cancel``/``jobs.delete`` raise Forbidden for another user's job (viewer/panel_jobs.py).
+        user: the logged-in user of this tab (``odoviz_server.auth.User``: ``name``, ``role``,
+            ``is_admin``), None when the server runs without accounts.
         tab: the tab itself: its model (layers, active, view, selection) and every action the
             built-in folders use (``load``, ``activate`` and ``resample`` above are its shortcuts).
     """
@@ -80,6 +85,7 @@ class PanelContext:
     resample: Callable[[float, float], None] = lambda every_m, every_deg: None
     jobs: JobRunner | None = None
     tab: Tab = field(kw_only=True)
+    user: User | None = field(default=None, kw_only=True)
 
 
 class ViewerPanel(Protocol):

@@ -20,6 +20,7 @@ import io
 import logging
 import secrets
 import threading
+import time
 from typing import TYPE_CHECKING, Any
 
 import viser
@@ -31,6 +32,8 @@ from odoviz_server.viewer.session import Session, ViewerContext
 if TYPE_CHECKING:
     from viser import ClientHandle
 
+    from odoviz_server.auth import User
+
 log = logging.getLogger(__name__)
 
 #: Only the proxy on this host talks to viser.
@@ -39,6 +42,10 @@ VISER_HOST = "127.0.0.1"
 KEY_HEADER = "X-Odoviz-Viewer-Key"
 #: The handshake header carrying the tab's deep link query (deep_link.py), set by the proxy.
 LINK_HEADER = "X-Odoviz-Viewer-Link"
+#: The handshake header carrying a one-time ticket for the tab's logged-in user (:meth:`ViewerHub.upstream_headers`).
+USER_HEADER = "X-Odoviz-Viewer-User"
+#: A ticket not claimed by a connection this soon is dropped (the proxy connects at once).
+TICKET_TTL_S = 60.0
 
 
 class ViewerHub:
@@ -55,6 +62,7 @@ class ViewerHub:
         self._sessions: dict[int, Session] = {}
         self._key = secrets.token_urlsafe(32)
         self._refused: set[int] = set()  # client ids closed for a missing key: never given a session
+        self._tickets: dict[str, tuple[float, User]] = {}  # ticket -> (monotonic time issued, user)
         #: What a tab opened without a deep link shows (``odoviz serve`` on the demo sets the demo's).
         self.first_view = DeepLink()
         self._ws_layer: Any = None  # viser's websocket server (viser.infra.WebsockServer), once started
@@ -79,9 +87,19 @@ class ViewerHub:
         """
         self.first_view = parse_link(query)
 
-    def upstream_headers(self) -> dict[str, str]:
-        """Headers a connection to viser's port must send to be served (the proxy's handshake)."""
-        return {KEY_HEADER: self._key}
+    def upstream_headers(self, user: User | None = None) -> dict[str, str]:
+        """Headers a connection to viser's port must send to be served (the proxy's handshake), and
+        for a logged-in ``user`` a one-time ticket: the session made for that connection is theirs
+        (its panels submit jobs as them). A ticket, not the name, so the session gets the very
+        ``User`` the proxy authenticated (with its role)."""
+        headers = {KEY_HEADER: self._key}
+        if user is not None:
+            ticket, now = secrets.token_urlsafe(16), time.monotonic()
+            with self._lock:
+                self._tickets = {t: v for t, v in self._tickets.items() if now - v[0] < TICKET_TTL_S}
+                self._tickets[ticket] = (now, user)
+            headers[USER_HEADER] = ticket
+        return headers
 
     def sessions(self) -> dict[int, Session]:
         """A copy of client id -> session, for the connected clients."""
@@ -134,7 +152,7 @@ class ViewerHub:
         if client.client_id in self._refused:  # its first message slipped in before the close
             return
         link = self._link_of(client.client_id)
-        session = Session(client, self.context)
+        session = Session(client, self.context, self._user_of(client.client_id))
         with self._lock:
             if self._server is None:  # stopped while this client was connecting
                 session.close()
@@ -145,6 +163,19 @@ class ViewerHub:
             # Loading parses files (seconds the first time): not on viser's event loop, which runs this.
             threading.Thread(target=session.open_link, args=(link,), name=f"viewer-link-{client.client_id}",
                              daemon=True).start()
+
+    def _handshake_header(self, client_id: int, name: str) -> str:
+        server = self._server
+        live = None if server is None else server._websock_server._live_connections.get(client_id)
+        request = getattr(live, "request", None)
+        return "" if request is None else str(request.headers.get(name, ""))
+
+    def _user_of(self, client_id: int) -> User | None:
+        """The user whose ticket the proxy put in this client's handshake (claimed once), or None."""
+        ticket = self._handshake_header(client_id, USER_HEADER)
+        with self._lock:
+            issued = self._tickets.pop(ticket, None) if ticket else None
+        return None if issued is None else issued[1]
 
     def _link_of(self, client_id: int) -> DeepLink:
         """The deep link the proxy put in this client's handshake (:data:`LINK_HEADER`); empty when

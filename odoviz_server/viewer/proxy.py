@@ -83,7 +83,9 @@ def add_viewer_routes(app: FastAPI, hub: ViewerHub) -> None:
     async def viewer_socket(ws: WebSocket) -> None:
         port = await run_in_threadpool(hub.port)
         link = unquote(ws.cookies.get(LINK_COOKIE, ""))
-        await relay(ws, f"ws://127.0.0.1:{port}", {**hub.upstream_headers(), **({LINK_HEADER: link} if link else {})})
+        user = getattr(ws.state, "user", None)  # the auth middleware's (None without accounts)
+        headers = hub.upstream_headers(user)
+        await relay(ws, f"ws://127.0.0.1:{port}", {**headers, **({LINK_HEADER: link} if link else {})})
 
 
 async def relay(ws: WebSocket, upstream_url: str, headers: dict[str, str] | None = None) -> None:

@@ -33,6 +33,7 @@ from odoviz_server.viewer.extensions import PanelContext, ViewerPanel, start_pan
 from odoviz_server.viewer.geometry import ViewOffsets
 from odoviz_server.viewer.layers import TrajectoryLayer, View, sizes_for, warm_up
 from odoviz_server.viewer.offsets_panel import OffsetsPanel
+from odoviz_server.viewer.panel_jobs import PanelJobs
 from odoviz_server.viewer.panels import SamplingPanel, TimePanel
 from odoviz_server.viewer.picking import nearest_drawn_pose
 from odoviz_server.viewer.playback import step_pose
@@ -46,6 +47,7 @@ from odoviz_server.viewer.tiles import TileSource
 if TYPE_CHECKING:
     from viser import ClientHandle, SceneClickEvent
 
+    from odoviz_server.auth import User
     from odoviz_server.curation.sampling import Steps
     from odoviz_server.jobs.runner import JobRunner
 
@@ -72,10 +74,12 @@ class Session:
     Args:
         client: the viser client; its ``gui`` and ``scene`` are this session's alone.
         context: the app's store, registry, data root and memo.
+        user: who opened the tab (the proxy's authenticated user; None without accounts): jobs its
+            panels submit are theirs (viewer/panel_jobs.py).
     """
 
-    def __init__(self, client: ClientHandle, context: ViewerContext) -> None:
-        self.client, self.context = client, context
+    def __init__(self, client: ClientHandle, context: ViewerContext, user: User | None = None) -> None:
+        self.client, self.context, self.user = client, context, user
         self.lock = threading.RLock()
         self.layers: list[TrajectoryLayer] = []
         self.active: TrajectoryLayer | None = None
@@ -90,7 +94,9 @@ class Session:
         self._last_marker_pick = 0.0
         self.builtin_panels: dict[str, ViewerPanel] = {}
         self.plugin_panels: dict[str, ViewerPanel] = {}
-        shared = self._panel_context()
+        shared = self.panel_context = self._panel_context()
+        if user is not None:  # with accounts: whose tab this is (its jobs are theirs); logging out is on /
+            client.gui.add_markdown(f"Logged in as **{_markdown_escape(user.name)}** · [account](/)")
         # The folders in the order the GUI shows them, each a ViewerPanel of the one context plugins get.
         self.data = DataPanel(shared, sorted(context.registry.parsers))
         self.time = TimePanel(shared)
@@ -115,8 +121,8 @@ class Session:
         return PanelContext(
             client.gui, client.scene, self.layers_active_first, self.context.data_root, self.context.store,
             self.context.memo, lambda title, message: client.add_notification(title, message, auto_close_seconds=8.0),
-            client.send_file_download, self.lock, self.load, self.activate, self.resample, self.context.jobs,
-            tab=self)
+            client.send_file_download, self.lock, self.load, self.activate, self.resample,
+            None if self.context.jobs is None else PanelJobs(self.context.jobs, self.user), tab=self, user=self.user)
 
     # -- the model, read (Tab) -------------------------------------------------------------------
     def layers_active_first(self) -> list[TrajectoryLayer]:
@@ -335,3 +341,8 @@ class Session:
     def _select_unless_pinned(self, layer: TrajectoryLayer, pose: int) -> None:
         if not self.pinned:
             self.select(layer, pose)
+
+
+def _markdown_escape(text: str) -> str:
+    """``text`` shown literally in viser's markdown (user names may hold ``_``, ``.``, ``-``)."""
+    return "".join("\\" + c if c in "\\`*_{}[]()#+-.!|<>~" else c for c in text)

@@ -19,6 +19,7 @@ if TYPE_CHECKING:
     import numpy as np
     from viser import ClientHandle
 
+    from odoviz_server.auth import User
     from odoviz_server.curation.sampling import Steps
     from odoviz_server.model.trajectory_store import LoadedTrajectory
     from odoviz_server.viewer.geometry import ViewOffsets
@@ -43,6 +44,10 @@ class Tab(Protocol):
 
     @property
     def closed(self) -> bool: ...
+
+    @property
+    def user(self) -> User | None:
+        """The logged-in user of this tab (None without accounts); jobs its panels submit are theirs."""
 
     @property
     def layers(self) -> list[TrajectoryLayer]:

@@ -80,5 +80,72 @@ def test_the_login_form_leads_back_to_a_working_viewer(browser: Any, base_url: s
         assert cookie["httpOnly"] and cookie["sameSite"] == "Lax" and not cookie["secure"]  # plain http here
         me = page.evaluate("fetch('/api/auth/me').then(r => r.json())")
         assert me["user"]["name"] == "bob" and me["via"] == "session"
+        page.get_by_text("Logged in as bob").wait_for()  # the viewer's line above its folders
+    finally:
+        context.close()
+
+
+def test_the_data_root_page_shows_the_user_and_logs_out(browser: Any, base_url: str) -> None:
+    context = browser.new_context()
+    try:
+        page = context.new_page()
+        page.set_default_timeout(20_000)
+        page.goto(f"{base_url}/login")
+        page.get_by_label("user name").fill("bob")
+        page.get_by_label("password").fill(PASSWORD)
+        page.get_by_role("button", name="log in").click()
+        page.wait_for_url(f"{base_url}/")
+        account = page.locator("#account")
+        account.wait_for(state="visible")
+        assert account.inner_text().startswith("logged in as bob")
+        page.get_by_role("button", name="log out").click()
+        page.wait_for_url(f"{base_url}/login")
+        assert page.evaluate("fetch('/api/auth/me').then(r => r.status)") == 401  # the session has ended
+        page.goto(f"{base_url}/")
+        page.wait_for_url("**/login?next=%2F")  # logged out: the data root page is behind the login again
+    finally:
+        context.close()
+
+
+@pytest.fixture(scope="module")
+def no_auth_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """``http://127.0.0.1:<port>`` of an app without accounts (auth none), uvicorn in a thread."""
+    import threading
+
+    import uvicorn
+
+    from odoviz_server.app import create_app
+    from odoviz_server.settings import Settings
+
+    root = tmp_path_factory.mktemp("no-auth")
+    (root / "notes.txt").write_text("hello\n")
+    app = create_app(Settings(data_root=root, state_dir=root.parent / "no-auth-state"))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    while not server.started:
+        time.sleep(0.02)
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(10)
+
+
+def test_without_accounts_the_page_shows_no_user(browser: Any, no_auth_url: str) -> None:
+    context = browser.new_context()
+    try:
+        page = context.new_page()
+        page.set_default_timeout(20_000)
+        with page.expect_response("**/api/auth/me") as answer:
+            page.goto(f"{no_auth_url}/")
+        assert answer.value.json() == {"auth": "none", "user": None, "via": None}
+        page.get_by_text("notes.txt").wait_for()
+        assert page.locator("#account").is_hidden()
+        assert page.get_by_role("button", name="log out").count() == 0 or not page.get_by_role(
+            "button", name="log out").is_visible()
     finally:
         context.close()
