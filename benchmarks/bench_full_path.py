@@ -137,6 +137,8 @@ def run_size(registry: Registry, ins: Path, cache: Path, runs: int, stages: set[
     if "parse" in stages:
         t = timed("parse -> image poses (no cache)", p.parse, runs)
         out.update(poses_of("parse", t))
+        if stages == {"parse"}:
+            return out  # only the parse was asked for
     first = p.warm()
     entry = TrajectoryStore(registry, cache).entry_path(first.id)
     print(f"  {len(first.trajectory):,} image poses, cameras {', '.join(first.trajectory.cameras)}; "

@@ -19,17 +19,26 @@ from typing import Any
 import numpy as np
 import pyproj
 
-from odoviz_server.model.geo import lla_to_utm, utm_epsg
+from odoviz_server.io.confined import ConfinedFiles
+from odoviz_server.io.textio import decimal_names, fast_numeric_columns
+from odoviz_server.model.geo import lla_to_enu, lla_to_utm, utm_epsg
 from odoviz_server.model.interpolate import bracket, lerp
 from odoviz_server.model.parser_base import Progress, no_progress
-from odoviz_server.model.trajectory import Trajectory
+from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 from odoviz_server.parsers._robotcar import (
+    CAMERA_DIRS,
+    DATASET,
     NED_BODY,
     RECORDS_CONF,
+    STEREO,
     Records,
     RobotCarParser,
-    build_trajectory,
+    check_header,
+    image_names,
+    read_only,
     read_table,
+    resolve_origin,
+    select_poses,
 )
 from odoviz_server.registry import Registry
 
@@ -55,15 +64,58 @@ class RobotCarInsParser(RobotCarParser):
     def load(self, path: Path, conf: Mapping[str, Any], progress: Progress = no_progress) -> Trajectory:
         conf = self.resolve_conf(conf)
         progress(0.0, f"reading {path.name}")
-        table = read_table(path, COLUMNS, int_cols=(0,), float_cols=USED, files=self.files)
-        c = table.columns
+        c = read_ins_columns(path, self.files)
         # yaw is the heading in radians, 0 = north, clockwise seen from above (NED).
         rec = Records(timestamps_us=c[0], lla=(c[2], c[3], c[4]), headings_deg=np.mod(np.degrees(c[14]), 360.0),
                       rpy_rad=(c[12], c[13], c[14]))
-        trajectory = build_trajectory(self, path, conf, rec, "INS", NED_BODY, progress)
+        trajectory = _build_trajectory(self, path, conf, rec, progress)
         # The INS roll/pitch/yaw are body-to-NED (true north), beside ENU/UTM positions: say so for exports.
         trajectory = trajectory.replace(meta=dataclasses.replace(trajectory.meta, orientation_frame="ned"))
         return utm_positions(trajectory, c[0], (c[2][0], c[3][0]), (c[5], c[6], c[7]), conf["origin_lla"])
+
+
+def _build_trajectory(parser: RobotCarParser, path: Path, conf: Mapping[str, Any], rec: Records,
+                      progress: Progress) -> Trajectory:
+    """``_robotcar.build_trajectory(parser, path, conf, rec, "INS", NED_BODY, progress)``, the same
+    trajectory, with the image names built by ``textio.decimal_names`` (several times faster than
+    ``image_names`` for RobotCar's 16-digit µs; that is the fallback for other stamps)."""
+    poses, source, notes = select_poses(path, rec, conf, "INS", progress, parser.files)
+    origin = resolve_origin(conf["origin_lla"], rec)
+    images = _image_names(poses.timestamps_us, conf["camera"]) if source == "image timestamps" else {}
+    meta = TrajectoryMeta(
+        dataset=DATASET, parser=parser.name, parser_version=parser.version,
+        source_files=(str(path),), origin_lla=origin, pose_source=source, notes=tuple(notes),
+        frame=f"positions: ENU metres (x east, y north, z up) about origin_lla; {NED_BODY}")
+    progress(1.0, f"{len(poses.valid)} poses")
+    q = poses.orientations_wxyz
+    return Trajectory(
+        timestamps_s=read_only(poses.timestamps_us / 1e6),
+        timestamps_us=read_only(np.ascontiguousarray(poses.timestamps_us)),
+        positions_xyz_m=read_only(lla_to_enu(poses.lla, origin)), gps_lla=read_only(poses.lla),
+        headings_deg=read_only(poses.headings_deg), orientations_wxyz=None if q is None else read_only(q),
+        valid=read_only(poses.valid), indices=read_only(poses.indices), images=images, meta=meta)
+
+
+def _image_names(timestamps_us: np.ndarray, camera: str) -> dict[str, np.ndarray]:
+    """``_robotcar.image_names``: camera -> (M,) ``<dir>/<µs>.png`` for the cameras sharing ``camera``'s frames."""
+    cams = STEREO if camera in STEREO else (camera,)
+    built = decimal_names(timestamps_us, [CAMERA_DIRS[cam] + "/" for cam in cams], ".png")
+    return image_names(timestamps_us, camera) if built is None else dict(zip(cams, built, strict=True))
+
+
+def read_ins_columns(path: Path, files: ConfinedFiles) -> dict[int, np.ndarray]:
+    """Column index -> (R,) values of ``ins.csv``: int64 timestamps, float64 :data:`USED` columns.
+
+    A clean file is read by polars (``textio.fast_numeric_columns``, about 2.5x faster than numpy's
+    tokenizer); anything else, and any file when polars is not installed, by ``read_table``,
+    which names the line and field of what is wrong (the bytes are read a second time only then).
+    """
+    data = files.read_text_bytes(path)
+    check_header(path, data, COLUMNS)
+    fast = fast_numeric_columns(data, len(COLUMNS), (0,), USED, skip_lines=1)
+    if fast is not None:
+        return fast
+    return read_table(path, COLUMNS, int_cols=(0,), float_cols=USED, files=files).columns
 
 
 def utm_positions(t: Trajectory, record_us: np.ndarray, first_lat_lon: tuple[float, float],

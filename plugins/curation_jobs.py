@@ -39,6 +39,8 @@ class SampleKind(JobKind):
     params_model = SampleParams
     inputs = (InputSpec("trajectory", "the trajectory file, relative to the data root", type="file"),)
     output = "sampled_poses.json"
+    #: Reads one file, writes only its work folder: safe to run again where a node died.
+    idempotent = True
 
     def run(self, params: SampleParams, inputs: dict[str, Path], workdir: Path,
             reporter: Reporter) -> dict[str, Any]:

@@ -227,3 +227,16 @@ def test_the_schema_documents_401_in_password_mode(client: TestClient, root: Pat
     assert "401" in paths["/api/auth/login"]["post"]["responses"]  # its own: wrong password
     with TestClient(create_app(Settings(data_root=root, state_dir=state))) as c:  # auth none: never 401
         assert "401" not in c.get("/openapi.json").json()["paths"]["/api/files/{path}"]["get"]["responses"]
+
+
+def test_answers_to_a_logged_in_user_are_private_and_revalidated(client: TestClient) -> None:
+    """A shared cache (the reverse proxy) must not keep them, and a browser must ask again before
+    reusing one: after logout a cached page would otherwise still show."""
+    anonymous = client.get("/login")
+    assert anonymous.headers["cache-control"] == "no-store"  # the route's own value stays
+    log_in(client, BOB)
+    page = client.get("/")
+    assert page.status_code == 200 and page.headers["cache-control"] == "private, no-cache"
+    assert "private" in client.get("/api/auth/me").headers["cache-control"]
+    client.post("/api/auth/logout")
+    assert client.get("/", headers={"accept": "text/html"}, follow_redirects=False).status_code == 303

@@ -151,3 +151,30 @@ def test_the_login_users_of_test_auth_api_are_shared(tmp_path: Path) -> None:
     with TestClient(password_app(tmp_path, tmp_path / "s")) as c:
         for name, password in (ANN, BOB):
             assert c.post("/api/auth/login", json={"username": name, "password": password}).status_code == 200
+
+
+def test_the_queue_cap_counts_each_accounts_own_jobs(tmp_path: Path) -> None:
+    """With accounts, ``max_queued_jobs`` is per submitter: bob's full queue does not hold ann's."""
+    root, state = tmp_path / "data", tmp_path / "state"
+    root.mkdir()
+    make_users(state)
+    store = UserStore(users_path(state))
+    headers = {name: {"Authorization": f"Bearer {store.create_token(name)[1]}"} for name in ("ann", "bob")}
+    store.close()
+    registry = build_registry(use_entry_points=False)
+    registry.job_kinds["steps"] = StepsKind
+    settings = Settings(data_root=root, state_dir=state, auth="password", max_queued_jobs=1, job_workers=1)
+    with TestClient(create_app(settings, registry)) as c:
+        blocking = {"kind": "steps", "params": {"n": 1, "block": True}}
+        first = submit(c, headers["bob"], n=1, block=True)
+        end = time.monotonic() + DEADLINE_S  # bob's first job takes the one worker; the next one queues
+        while c.get(f"/api/jobs/{first['id']}", headers=headers["bob"]).json()["status"] == "queued":
+            assert time.monotonic() < end, "the first job never started"
+            time.sleep(0.05)
+        queued = submit(c, headers["bob"], n=1, block=True)
+        full = c.post("/api/jobs", json=blocking, headers=headers["bob"])
+        assert full.status_code == 429 and full.json()["error"] == "QueueFullError" and "'bob'" in full.json()["message"]
+        anns = submit(c, headers["ann"], n=1, block=True)  # ann's queue is her own
+        assert anns["submitted_by"] == "ann"
+        for job in (first, queued, anns):
+            c.post(f"/api/jobs/{job['id']}/cancel", headers=headers["ann"])

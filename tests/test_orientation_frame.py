@@ -9,7 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from odoviz_server.curation.text_exports import ORIENTATION_AS_LOADED, ORIENTATION_NED_TO_ENU, export_orientations
+from odoviz_server.curation.text_exports import (
+    ORIENTATION_AS_LOADED,
+    ORIENTATION_NED_TO_ENU,
+    export_orientations,
+)
 from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.registry import Registry

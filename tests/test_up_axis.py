@@ -23,6 +23,8 @@ from odoviz_server.model.up_axis import HEADING_AXES, UP_AXES, headings_deg_abou
 from odoviz_server.parsers.kitti import KittiParser
 from odoviz_server.parsers.tum import TumParser
 from odoviz_server.registry import Registry
+from odoviz_server.viewer.geometry import apply_offsets
+from odoviz_server.viewer.layers import view_offsets
 
 #: ENU world (x east, y north, z up) -> camera world (x right, y down, z forward): (x, y, z) -> (x, -z, y).
 ENU_TO_CAMERA = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -175,3 +177,18 @@ def test_hand_built_trajectories_default_to_z_up() -> None:
     t = Trajectory(timestamps_s=np.arange(3.0), positions_xyz_m=np.zeros((3, 3)),
                    meta=TrajectoryMeta(dataset="t", parser="t", parser_version="1"))
     assert (t.meta.up_axis, t.meta.ground_axes, t.select(np.array([0, 2])).meta.ground_axes) == ("+z", (0, 1), (0, 1))
+
+
+@pytest.mark.parametrize("up", UP_AXES)
+def test_the_viewer_turns_each_up_axis_to_the_scenes_z(up: str) -> None:
+    offsets = view_offsets(TumParser, {"up_axis": up})
+    up_vec = np.cross(*(np.array(v, float) for v in HEADING_AXES[up][:2]))
+    np.testing.assert_allclose(apply_offsets(up_vec[None], offsets)[0], [0.0, 0.0, 1.0], atol=1e-12)
+    assert TumParser.default_offsets_of({"up_axis": "-y"}) == KittiParser.default_offsets
+
+
+def test_a_camera_frame_estimate_is_shown_as_its_z_up_motion(store: TrajectoryStore, files: dict[str, Path]) -> None:
+    z_up, camera = open_tum(store, files["z_up"]), store.open(files["camera"], "tum", {"up_axis": "-y"})
+    shown = apply_offsets(camera.trajectory.positions_xyz_m, view_offsets(camera.parser, camera.conf))
+    np.testing.assert_allclose(shown, z_up.trajectory.positions_xyz_m, atol=1e-9)
+    assert list(camera.summary["defaults"]["offsets"]["rotation_deg"]) == [-90.0, 0.0, 0.0]

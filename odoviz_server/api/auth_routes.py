@@ -24,8 +24,9 @@ import orjson
 from fastapi import APIRouter, FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
+from starlette.datastructures import MutableHeaders
 from starlette.requests import HTTPConnection
-from starlette.types import ASGIApp, Receive, Scope, Send
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from starlette.websockets import WebSocket
 
 from odoviz_server.auth import (
@@ -102,6 +103,9 @@ class AuthMiddleware:
             return
         conn = HTTPConnection(scope)
         user = current_user(conn)
+        if user is not None and scope["type"] == "http":
+            await self.app(scope, receive, _private(send))
+            return
         if user is not None or auth_gate(conn).mode == "none" or scope["path"] in PUBLIC_PATHS:
             await self.app(scope, receive, send)
             return
@@ -110,6 +114,25 @@ class AuthMiddleware:
             return
         answer = refusal(conn, scope.get("method", "GET"))
         await answer(scope, receive, send)
+
+
+def _private(send: Send) -> Send:
+    """``send`` marking answers to a logged-in user ``private`` (no shared cache, e.g. the reverse
+    proxy, keeps them) and, where the route said nothing, ``no-cache`` (the browser asks again
+    before reusing one, so after logging out a cached page is not shown: the server refuses it)."""
+
+    async def send_private(message: Message) -> None:
+        if message["type"] == "http.response.start":
+            headers = MutableHeaders(scope=message)
+            given = headers.get("cache-control")
+            if given is None:
+                headers["Cache-Control"] = "private, no-cache"
+            elif "private" not in given and "no-store" not in given:
+                rest = [d for d in (p.strip() for p in given.split(",")) if d and d.lower() != "public"]
+                headers["Cache-Control"] = ", ".join(["private", *rest])
+        await send(message)
+
+    return send_private
 
 
 def refusal(conn: HTTPConnection, method: str) -> Response:

@@ -4,11 +4,18 @@ the auth mode (docs/auth.md). Core code: no FastAPI here; ``api/auth_routes.py``
 
 from __future__ import annotations
 
-from odoviz_server.auth.errors import AuthenticationRequired, AuthModeError, Forbidden, LoginFailed, LoginThrottled
+from odoviz_server.auth.errors import (
+    AuthenticationRequired,
+    AuthModeError,
+    Forbidden,
+    LoginFailed,
+    LoginThrottled,
+)
 from odoviz_server.auth.gate import AuthGate, Identity
 from odoviz_server.auth.login_limit import LoginLimiter
 from odoviz_server.auth.mode import AuthMode, is_loopback, may_modify, mode_for_settings, resolve_mode
 from odoviz_server.auth.store import ROLES, SESSION_TTL_S, User, UserStore, users_path
 
-__all__ = ["ROLES", "SESSION_TTL_S", "AuthGate", "AuthMode", "AuthModeError", "Identity", "AuthenticationRequired", "Forbidden",
-           "LoginFailed", "LoginLimiter", "LoginThrottled", "User", "UserStore", "is_loopback", "may_modify", "mode_for_settings", "resolve_mode", "users_path"]
+__all__ = ["ROLES", "SESSION_TTL_S", "AuthGate", "AuthMode", "AuthModeError", "AuthenticationRequired", "Forbidden",
+           "Identity", "LoginFailed", "LoginLimiter", "LoginThrottled", "User", "UserStore", "is_loopback",
+           "may_modify", "mode_for_settings", "resolve_mode", "users_path"]

@@ -106,7 +106,7 @@ class LazyImages:
         self._stop.set()
         pending.unregister(self)
         if self._thread is not None:
-            self._thread.join(timeout=30)
+            self._thread.join(timeout=5)  # the workers are terminated within ~0.2 s of the flag
 
     def _run(self, progress: ImagesProgress | None) -> None:
         report = progress or (lambda done, total: None)

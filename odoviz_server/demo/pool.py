@@ -96,9 +96,16 @@ def render_all(root: Path, worlds: Mapping[str, World], batches: Sequence[ImageB
     ctx = multiprocessing.get_context("spawn")
     with ctx.Pool(min(workers, len(pieces)), initializer=_init,
                   initargs=(dict(worlds), str(root), nice)) as pool:
-        for n in pool.imap_unordered(_render_piece, pieces):
+        results = pool.imap_unordered(_render_piece, pieces)
+        for _ in pieces:
+            while True:
+                if stop is not None and stop.is_set():
+                    return done  # leaving the block terminates the workers at once
+                try:
+                    n = results.next(timeout=0.2)  # wake up to look at ``stop`` while a piece renders
+                    break
+                except multiprocessing.TimeoutError:
+                    continue
             done += n
             progress(done, total)
-            if stop is not None and stop.is_set():
-                break  # leaving the block terminates the workers
     return done

@@ -302,3 +302,122 @@ def _number_shape(text: str) -> tuple[int, bool, int]:
     mantissa, _, exponent = text.lower().partition("e")
     decimals = len(mantissa.partition(".")[2]) if "." in mantissa else 0
     return decimals, "e" in text.lower(), len(exponent.lstrip("+-"))
+
+
+# -- the fastest reader: polars, for clean tables ------------------------------------------------
+def fast_numeric_columns(data: bytes, ncols: int, int_cols: Sequence[int], float_cols: Sequence[int], *,
+                         skip_lines: int = 0, delimiter: str = ",") -> dict[int, np.ndarray] | None:
+    """Columns of a *clean* delimited table read with polars' multi-threaded CSV reader, or None.
+
+    About 2.5x faster than numpy's tokenizer on RobotCar's 20 MB ``ins.csv`` (docs/benchmarks.md);
+    the values are the same (both parse decimal text to the nearest float64, integers exactly).
+    Nothing here reports errors: None means "not known to be clean" (polars missing, a field that
+    is not a number, a ragged or short line, a missing value, NaN or infinity in a float column,
+    an integer column that does not increase), and the caller then takes its numpy path, which
+    names the file, line and field of whatever is wrong, exactly as before.
+
+    Args:
+        data: the text (no BOM), ``skip_lines`` header lines first.
+        ncols: fields per line; the last column must be among those read (a short line then
+            leaves it missing and is caught).
+        int_cols: columns read as exact int64 (the first must increase strictly); float_cols:
+            as float64. Other columns are not read, as with numpy's 1-byte text fields.
+    Returns:
+        column index -> (N,) read-only array, or None.
+    """
+    wanted = sorted({*int_cols, *float_cols})
+    if not wanted or wanted[-1] != ncols - 1:
+        return None
+    try:
+        import polars as pl
+    except ImportError:  # an optional speed-up: numpy reads the same tables
+        return None
+    try:
+        # Types are inferred (polars' column names differ between versions, so none are named here)
+        # and checked below: the int columns must come out Int64, the float ones Float64 or Int64.
+        frame = pl.read_csv(data, has_header=False, skip_rows=skip_lines, separator=delimiter, quote_char=None,
+                            columns=wanted)
+    except Exception:  # any parse failure: numpy's path finds and names it
+        return None
+    if frame.height == 0 or frame.width != len(wanted) or any(s.null_count() for s in frame.iter_columns()):
+        return None
+    out = {}
+    for i, series in zip(wanted, frame.iter_columns(), strict=True):
+        if (i in int_cols and series.dtype != pl.Int64) or series.dtype not in (pl.Int64, pl.Float64):
+            return None
+        values = series.to_numpy() if i in int_cols else series.cast(pl.Float64).to_numpy()
+        if i in float_cols and not np.isfinite(values).all():
+            return None
+        values.flags.writeable = False
+        out[i] = values
+    if int_cols and not (np.diff(out[int_cols[0]]) > 0).all():
+        return None
+    # polars ignores fields beyond the last column read; a short line leaves the last column
+    # missing (refused above), so exactly ncols fields on every line <=> this many delimiters.
+    if _count_byte(data, ord(delimiter), _body_start(data, skip_lines)) != frame.height * (ncols - 1):
+        return None
+    return out
+
+
+def _body_start(data: bytes, skip_lines: int) -> int:
+    """Offset of the first byte after ``skip_lines`` lines."""
+    start = 0
+    for _ in range(skip_lines):
+        end = data.find(b"\n", start)
+        start = len(data) if end < 0 else end + 1
+    return start
+
+
+def _count_byte(data: bytes, byte: int, start: int, chunk: int = 1 << 18) -> int:
+    """Occurrences of ``byte`` in ``data[start:]``, compared in cache-sized chunks (no 20 MB temporaries)."""
+    view = np.frombuffer(data, np.uint8)
+    return sum(int(np.count_nonzero(view[i:i + chunk] == byte)) for i in range(start, len(view), chunk))
+
+
+# -- integers to text, fast ----------------------------------------------------------------------
+def decimal_names(values: np.ndarray, prefixes: Sequence[str], suffix: str) -> list[np.ndarray] | None:
+    """For each prefix, the (N,) str array ``f"{prefix}{v}{suffix}"`` of the (N,) int64 ``values``
+    (read-only), or None unless all values have the same number of digits, 1 to 16.
+
+    The code points are written straight into each array's buffer: the digits once (int64 split
+    into 8-digit halves, int32 division into 4-digit groups, one ``np.take`` from a table of
+    "0000".."9999"), then per prefix one broadcast row and one block copy. The values equal
+    ``np.strings.add(prefix, np.strings.add(values.astype(str), suffix))``, and the dtype is the
+    narrowest, ``U{len(prefix) + digits + len(suffix)}``; it takes a fraction of the time
+    (RobotCar: three cameras of 35,514 ``<dir>/<µs>.png`` names, docs/benchmarks.md).
+    """
+    v = np.asarray(values, np.int64)
+    if not len(v) or v.min() < 1:
+        return None
+    width = len(str(int(v[0])))
+    if width > 16 or v.min() < 10 ** (width - 1) or v.max() >= 10**width:
+        return None
+    hi = v // 10**8  # floor_divide by a constant is several times faster in numpy than divmod
+    groups = np.empty((len(v), 4), np.int32)
+    for k, half in enumerate((hi.astype(np.int32), (v - hi * 10**8).astype(np.int32))):
+        upper = half // 10_000
+        groups[:, 2 * k] = upper
+        groups[:, 2 * k + 1] = half - upper * 10_000
+    # np.take rather than fancy indexing: the same gather, several times faster here.
+    digits = np.take(_four_digits(), groups.reshape(-1), axis=0).reshape(len(v), 16)[:, 16 - width:]
+    out = []
+    for prefix in prefixes:
+        p = len(prefix)
+        codes = np.empty((len(v), p + width + len(suffix)), np.uint32)
+        codes[:] = np.frombuffer((prefix + "0" * width + suffix).encode("utf-32-le"), "<u4")
+        codes[:, p:p + width] = digits
+        names = codes.view(f"<U{codes.shape[1]}").reshape(len(v))
+        names.flags.writeable = False
+        out.append(names)
+    return out
+
+
+_FOUR_DIGITS: list[np.ndarray] = []
+
+
+def _four_digits() -> np.ndarray:
+    """(10000, 4) uint32 code points of "0000".."9999", built on first use."""
+    if not _FOUR_DIGITS:
+        _FOUR_DIGITS.append((np.arange(10_000)[:, None] // np.array([1000, 100, 10, 1]) % 10
+                             + ord("0")).astype(np.uint32))
+    return _FOUR_DIGITS[0]

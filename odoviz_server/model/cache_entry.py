@@ -1,15 +1,14 @@
 """The disk cache entry of a loaded trajectory (``<key>.npz``), written once and memory-mapped on reopen.
 
 An entry is an uncompressed zip of ``.npy`` members, as ``np.savez`` writes (``np.load`` reads it),
-with three differences that make a reopen cost well under a millisecond per array:
+with two differences that make a reopen cost a few milliseconds at full size:
 
 * every member's data starts on a 64-byte boundary of the file (the local header's extra field is
-  padded), so the arrays are aligned views into one read-only ``mmap`` of the file: nothing is
-  read or copied until it is used;
-* image names that are ``<prefix><µs timestamp><suffix>`` for every pose (RobotCar's
-  ``stereo/centre/<µs>.png``) are not stored: the meta keeps the prefix and suffix, and the names
-  are rebuilt from ``timestamps_us`` arithmetically (:func:`pattern_names`). The writer rebuilds
-  them and stores the pattern only when the rebuild equals the names exactly (same dtype too);
+  padded), so the arrays, image names included, are aligned read-only views into one ``mmap`` of
+  the file: nothing is copied, and the pages are the kernel's page cache, shared by every process
+  that opens the entry. Image names are stored as they are (numpy UTF-32 strings), not rebuilt from
+  their timestamps: rebuilding RobotCar's three cameras of ``<dir>/<µs>.png`` names (14 MB) took
+  twice as long as mapping them and checking their bytes (docs/benchmarks.md, docs/decisions.md);
 * integrity is checked by a 64-bit wrapping sum of every byte before the meta member (all array
   members with their headers and padding), kept in the meta, instead of zlib's CRC-32 of each
   member: one pass of numpy's ``add.reduce`` at memory speed (about 10x faster than
@@ -30,7 +29,6 @@ import os
 import struct
 import zipfile
 import zlib
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +39,7 @@ from odoviz_server.io.atomic import atomic_file
 from odoviz_server.model.trajectory import PointCloud, Trajectory, TrajectoryMeta
 
 #: Bump when the layout of cache entries changes; older entries are then rebuilt.
-CACHE_FORMAT = 4  # 2: summaries carry 3D and ground-plane path lengths; 3: aligned, sums, name patterns; 4: meta up_axis, ground_axes, orientation_frame
+CACHE_FORMAT = 4  # 2: summaries carry 3D and ground-plane path lengths; 3: aligned members, one checksum; 4: meta up_axis, ground_axes, orientation_frame
 META_ENTRY = "__meta__"
 #: Trajectory arrays stored under their own names; None-able ones are simply absent when None.
 ARRAY_FIELDS = ("timestamps_s", "positions_xyz_m", "timestamps_us", "orientations_wxyz", "headings_deg",
@@ -91,95 +89,12 @@ def _to_arrays(t: Trajectory) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Every array of ``t`` under a zip-safe name, and the JSON meta that rebuilds the rest."""
     arrays = {name: getattr(t, name) for name in ARRAY_FIELDS if getattr(t, name) is not None}
     cameras = list(t.images)
-    patterns: dict[str, list[str]] = {}
-    digits = stamp_digits(t.timestamps_us) if t.images and t.timestamps_us is not None else None
     # Camera names may hold any character; entries are numbered and the names kept in the meta.
-    for i, cam in enumerate(cameras):
-        found = find_pattern(t.images[cam], t.timestamps_us, digits)
-        if found is None:
-            arrays[f"image_{i}"] = t.images[cam]
-        else:
-            patterns[str(i)] = list(found)
+    arrays.update({f"image_{i}": t.images[cam] for i, cam in enumerate(cameras)})
     if t.point_cloud is not None:
         arrays["point_cloud_xyz_m"] = t.point_cloud.xyz_m
         arrays["point_cloud_rgb"] = t.point_cloud.rgb
-    return arrays, {"meta": t.meta.to_dict(), "cameras": cameras, "n": len(t), "image_patterns": patterns}
-
-
-def find_pattern(names: np.ndarray, stamps_us: np.ndarray | None,
-                 digits: np.ndarray | None = None) -> tuple[str, str] | None:
-    """(prefix, suffix) such that :func:`pattern_names` of ``stamps_us`` equals ``names`` exactly
-    (values and dtype), or None. ``digits``: :func:`stamp_digits` of the stamps, if at hand."""
-    if stamps_us is None or len(names) == 0:
-        return None
-    first, stamp = str(names[0]), str(int(stamps_us[0]))
-    at = first.find(stamp)
-    if at < 0:
-        return None
-    prefix, suffix = first[:at], first[at + len(stamp):]
-    rebuilt = pattern_names(prefix, stamps_us, suffix, digits)
-    if rebuilt.dtype != names.dtype or not np.array_equal(rebuilt, names):
-        return None
-    return prefix, suffix
-
-
-# -- names from stamps -------------------------------------------------------------------------------
-@lru_cache(maxsize=1)
-def _four_digits() -> np.ndarray:
-    """(10000, 4) uint32 code points of 0000..9999."""
-    return (np.arange(10_000)[:, None] // np.array([1000, 100, 10, 1]) % 10 + ord("0")).astype(np.uint32)
-
-
-def _codes(text: str) -> np.ndarray:
-    return np.frombuffer(text.encode("utf-32-le"), dtype="<u4")
-
-
-def stamp_digits(stamps_us: np.ndarray) -> np.ndarray | None:
-    """(N, D) uint32 code points of the decimal digits of (N,) int64 stamps that all have D digits
-    (1 <= D <= 16: RobotCar's µs have 16), or None when they differ in length or lie outside.
-
-    One int64 split into 8-digit halves, then int32 divisions into 4-digit groups and one lookup
-    in a table of "0000".."9999": several times faster than ``astype(str)`` (docs/benchmarks.md).
-    """
-    v = np.asarray(stamps_us, np.int64)
-    if not len(v):
-        return None
-    width = len(str(int(v[0])))
-    if v.min() < 10 ** (width - 1) or v.max() >= 10**width or width > 16 or v.min() < 0:
-        return None
-    # floor_divide by a constant is several times faster in numpy than divmod or remainder.
-    hi = v // 10**8
-    halves = (hi.astype(np.int32), (v - hi * 10**8).astype(np.int32))
-    groups = np.empty((len(v), 4), np.int32)
-    for k, half in enumerate(halves):
-        upper = half // 10_000
-        groups[:, 2 * k] = upper
-        groups[:, 2 * k + 1] = half - upper * 10_000
-    # np.take, not fancy indexing: the same gather, several times faster for (N*4,) rows.
-    return np.take(_four_digits(), groups.reshape(-1), axis=0).reshape(len(v), 16)[:, 16 - width:]
-
-
-def pattern_names(prefix: str, stamps_us: np.ndarray, suffix: str, digits: np.ndarray | None = None) -> np.ndarray:
-    """(N,) str ``f"{prefix}{stamp}{suffix}"`` of the (N,) int64 ``stamps_us``, read-only.
-
-    Args:
-        digits: ``stamp_digits(stamps_us)`` when already at hand (several cameras share the stamps).
-    When the stamps all have the same number of digits, the code points are written straight into
-    the array's buffer; otherwise ``astype(str)`` and string concatenation build the same names.
-    """
-    v = np.asarray(stamps_us, np.int64)
-    if digits is None:
-        digits = stamp_digits(v)
-    if digits is None:
-        out = np.strings.add(prefix, np.strings.add(v.astype(np.str_), suffix))
-    else:
-        p, d = len(prefix), digits.shape[1]
-        codes = np.empty((len(v), p + d + len(suffix)), np.uint32)
-        codes[:] = _codes(prefix + "0" * d + suffix)  # one broadcast row: faster than three column blocks
-        codes[:, p:p + d] = digits
-        out = codes.view(f"<U{codes.shape[1]}").reshape(len(v))
-    out.flags.writeable = False
-    return out
+    return arrays, {"meta": t.meta.to_dict(), "cameras": cameras, "n": len(t)}
 
 
 # -- read ------------------------------------------------------------------------------------------
@@ -279,15 +194,7 @@ def _from_arrays(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Traject
     cloud = None
     if "point_cloud_xyz_m" in arrays:
         cloud = PointCloud(xyz_m=arrays["point_cloud_xyz_m"], rgb=arrays["point_cloud_rgb"])
-    patterns = meta.get("image_patterns", {})
-    digits = stamp_digits(arrays["timestamps_us"]) if patterns else None
-    images = {}
-    for i, cam in enumerate(meta["cameras"]):
-        if str(i) in patterns:
-            prefix, suffix = patterns[str(i)]
-            images[cam] = pattern_names(prefix, arrays["timestamps_us"], suffix, digits)
-        else:
-            images[cam] = arrays[f"image_{i}"]
+    images = {cam: arrays[f"image_{i}"] for i, cam in enumerate(meta["cameras"])}
     fields = {name: arrays.get(name) for name in ARRAY_FIELDS}
     trajectory = Trajectory(meta=traj_meta, images=images, point_cloud=cloud, **fields)  # type: ignore[arg-type]
     if len(trajectory) != meta["n"]:

@@ -23,7 +23,7 @@ from odoviz_server.errors import ConfError
 from odoviz_server.io.confined import UNCONFINED, ConfinedFiles
 from odoviz_server.model.thresholds import threshold_to_json
 from odoviz_server.model.trajectory import Trajectory
-from odoviz_server.model.up_axis import UP_AXES, ground_axes_for
+from odoviz_server.model.up_axis import UP_AXES, UP_ROTATIONS_DEG, ground_axes_for
 
 __all__ = ["UP_AXES", "Offsets", "Parser", "ParserInfo", "Progress", "SamplingDefaults", "ground_axes_for",
            "no_progress"]
@@ -229,6 +229,16 @@ class Parser(ABC):
         if conf and "up_axis" in cls.default_conf and conf.get("up_axis"):
             return str(conf["up_axis"])
         return cls.up_axis
+
+    @classmethod
+    def default_offsets_of(cls, conf: Mapping[str, Any] | None) -> Offsets:
+        """The viewer's default offsets for a file loaded with ``conf``: :attr:`default_offsets`, or,
+        where the conf's up axis differs from the declared one (a TUM camera-frame estimate), those
+        with the rotation that turns that up axis to the scene's +z."""
+        up = cls.up_axis_for(conf)
+        if up == cls.up_axis:
+            return cls.default_offsets
+        return replace(cls.default_offsets, rotation_deg=UP_ROTATIONS_DEG[up])
 
     @classmethod
     def frame_axes(cls, trajectory: Trajectory, conf: Mapping[str, Any] | None) -> Trajectory:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -66,7 +67,7 @@ def summarize(trajectory: Trajectory, parser: type[Parser], conf: Mapping[str, A
         "notes": list(t.meta.notes),
         "defaults": {
             "sampling": parser.default_sampling.to_dict(),
-            "offsets": parser.info().default_offsets,
+            "offsets": asdict(parser.default_offsets_of(conf)),
         },
         "has_nan_positions": bool(np.isnan(t.positions_xyz_m).any()),
     }

@@ -38,6 +38,14 @@ HEADING_AXES: dict[str, tuple[tuple[int, int, int], tuple[int, int, int], tuple[
 }
 
 
+#: Per up axis: the viewer rotation (degrees about x, y, z; one axis each) that turns it to the z-up
+#: scene's +z, as KITTI's default offsets turn its camera frame (−90° about x takes −y to +z).
+UP_ROTATIONS_DEG: dict[str, tuple[float, float, float]] = {
+    "+z": (0.0, 0.0, 0.0), "-z": (180.0, 0.0, 0.0), "-y": (-90.0, 0.0, 0.0), "+y": (90.0, 0.0, 0.0),
+    "+x": (0.0, -90.0, 0.0), "-x": (0.0, 90.0, 0.0),
+}
+
+
 def check_up_axis(up_axis: str) -> str:
     """``up_axis`` when it is one of :data:`UP_AXES`.
 

@@ -20,9 +20,9 @@ updates in place); resampling changes the marker count, so the marker batch is r
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -111,7 +111,7 @@ class TrajectoryLayer:
         self.scene, self.slot, self.loaded, self.steps, self.on_pick = scene, slot, loaded, steps, on_pick
         trajectory = loaded.trajectory
         #: The parser's offsets (what "Reset to parser defaults" restores) and the ones in use.
-        self.default_offsets = view_offsets(loaded.parser)
+        self.default_offsets = view_offsets(loaded.parser, loaded.conf)
         self.offsets = self.default_offsets
         defaults = loaded.parser.default_sampling
         self.every_m, self.every_deg = float(defaults.every_m), float(defaults.every_deg)
@@ -318,10 +318,11 @@ class TrajectoryLayer:
         return np.column_stack([np.cos(yaw / 2), np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2)])
 
 
-def view_offsets(parser: type[Parser]) -> ViewOffsets:
+def view_offsets(parser: type[Parser], conf: Mapping[str, Any] | None = None) -> ViewOffsets:
     """How a parser's poses are placed in the z-up scene: its ``default_offsets`` (which are given
-    for this z-up scene, see docs/decisions.md)."""
-    return ViewOffsets.from_parser(parser.default_offsets)
+    for this z-up scene, see docs/decisions.md), turned for the conf's up axis where the format takes
+    one (``Parser.default_offsets_of``: a TUM camera-frame estimate is shown as KITTI is)."""
+    return ViewOffsets.from_parser(parser.default_offsets_of(conf))
 
 
 def sizes_for(extent: float) -> tuple[float, float]:

@@ -50,6 +50,11 @@ def browser() -> Iterator[Any]:
     sync_playwright = _require_browser()
     with sync_playwright() as p:
         chromium = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        # Playwright compiles string predicates (page.wait_for_function) with eval, which the
+        # server's Content-Security-Policy forbids on its own pages: contexts bypass CSP unless a
+        # test asks otherwise (tests/browser/test_csp_pages.py checks the pages with it enforced).
+        new_context = chromium.new_context
+        chromium.new_context = lambda **kwargs: new_context(**{"bypass_csp": True, **kwargs})
         yield chromium
         chromium.close()
 

@@ -1,7 +1,8 @@
 """Logging in with a real browser: `odoviz serve` on a state folder with a user runs with accounts
 (auto mode), the viewer sends an anonymous browser to the login page, the plain form logs it in and
 returns it to the viewer, whose websocket then works with the session cookie, which page scripts
-cannot read (HttpOnly)."""
+cannot read (HttpOnly); the viewer and the data-root page say who is logged in, the page's "log out"
+ends the session; without accounts the page shows no user."""
 
 from __future__ import annotations
 
@@ -144,8 +145,6 @@ def test_without_accounts_the_page_shows_no_user(browser: Any, no_auth_url: str)
             page.goto(f"{no_auth_url}/")
         assert answer.value.json() == {"auth": "none", "user": None, "via": None}
         page.get_by_text("notes.txt").wait_for()
-        assert page.locator("#account").is_hidden()
-        assert page.get_by_role("button", name="log out").count() == 0 or not page.get_by_role(
-            "button", name="log out").is_visible()
+        assert page.locator("#account").is_hidden() and not page.get_by_role("button", name="log out").is_visible()
     finally:
         context.close()

@@ -58,7 +58,7 @@ def open_page(browser: Any, base_url: str) -> Iterator[Callable[[str], tuple[Any
     contexts: list[Any] = []
 
     def opener(path: str) -> tuple[Any, list[str]]:
-        context = browser.new_context(viewport={"width": 1200, "height": 800})
+        context = browser.new_context(viewport={"width": 1200, "height": 800}, bypass_csp=False)  # enforced
         contexts.append(context)
         page = context.new_page()
         page.set_default_timeout(60_000)  # 2 CPUs may be busy with viser and Chromium
