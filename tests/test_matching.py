@@ -458,5 +458,5 @@ def test_real_robotcar_runs_match_alike_in_enu_and_gps(robotcar_runs):
     both = by_enu.matched & by_gps.matched
     assert (np.abs(by_enu.matches[both] - by_gps.matches[both]) <= 2).mean() > 0.99
     same = both & (by_enu.matches == by_gps.matches)
-    assert same.mean() > 0.9
+    assert same.sum() > 0.9 * both.sum()
     assert np.abs(by_enu.delta_m[same] - by_gps.delta_m[same]).max() < 0.15

@@ -141,17 +141,21 @@ def test_cache_entry_round_trips_as_aligned_read_only_views(tmp_path) -> None:
         np.testing.assert_array_equal(plain["image_0"], t.images["stereo_centre"])
 
 
-def test_every_flipped_bit_before_the_zip_directory_is_caught(tmp_path) -> None:
-    """Arrays, their headers and padding are summed, the meta is CRC-checked: a flip anywhere before
-    the zip's central directory makes read_entry raise (the store then rebuilds the entry)."""
+def test_every_flipped_bit_of_arrays_and_meta_is_caught(tmp_path) -> None:
+    """Arrays, their headers and padding are summed, the meta (JSON) is CRC-checked: a flip in any
+    of them makes read_entry raise (the store then rebuilds the entry). Only the meta's own local
+    header and the zip directory after it are left to zipfile's structural checks."""
     from odoviz_server.model.cache_entry import read_entry, write_entry
 
     entry = tmp_path / "k.npz"
     write_entry(entry, "k", full_trajectory(), {})
     blob = entry.read_bytes()
+    meta_header = blob.index(b"__meta__.npy") - 30
+    meta_data = meta_header + 30 + len("__meta__.npy")
     directory = blob.index(b"PK\x01\x02")
+    positions = [*range(0, meta_header, max(1, meta_header // 301)), *range(meta_data, directory, 7)]
     missed = []
-    for at in range(0, directory, max(1, directory // 301)):
+    for at in positions:
         for bit in (0, 7):
             damaged = bytearray(blob)
             damaged[at] ^= 1 << bit

@@ -63,16 +63,18 @@ def write_entry(target: Path, key: str, trajectory: Trajectory, summary: dict[st
         checked = f.tell()
         # mkstemp's descriptor is open for reading too: sum what was written, as a reader will.
         meta.update(checked_bytes=checked, checksum=checksum(np.frombuffer(os.pread(f.fileno(), checked, 0), np.uint8)))
-        _write_member(archive, f, META_ENTRY, np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8))
+        # Unpadded: the meta's bytes are read once, and its local header cannot be summed (it is
+        # rewritten with the meta's CRC and size after the meta, which holds the sum, is written).
+        _write_member(archive, f, META_ENTRY, np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), align=False)
 
 
-def _write_member(archive: zipfile.ZipFile, f: Any, name: str, a: np.ndarray) -> None:
+def _write_member(archive: zipfile.ZipFile, f: Any, name: str, a: np.ndarray, align: bool = True) -> None:
     """``a`` as the stored member ``<name>.npy``, its data starting on an :data:`ALIGN` boundary."""
     info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
     info.compress_type = zipfile.ZIP_STORED
-    # Pad the local header so that the member (whose .npy header numpy pads to 64) starts aligned.
-    room = (-(f.tell() + 30 + len(info.filename) + 4)) % ALIGN
-    info.extra = struct.pack("<HH", _PAD_ID, room) + bytes(room)
+    if align:  # pad the local header so that the member (whose .npy header numpy pads to 64) starts aligned
+        room = (-(f.tell() + 30 + len(info.filename) + 4)) % ALIGN
+        info.extra = struct.pack("<HH", _PAD_ID, room) + bytes(room)
     with archive.open(info, "w", force_zip64=a.nbytes > 1 << 30) as member:
         np.lib.format.write_array(member, a, allow_pickle=False)
 

@@ -93,8 +93,8 @@ def test_viewer_runs_its_inline_loader_and_websocket(open_page):
 
 def test_review_page(open_page):
     page, console = open_page("/plugins/retrieval_review/review.html")
-    page.locator("#folder, select, input").first.wait_for()
-    page.wait_for_load_state("networkidle")
+    # The script ran and its fetch of /discover came back (connect-src): it rewrites the placeholder.
+    page.locator("#folder[placeholder^='no distances']").wait_for()
     assert violations(page, console) == []
 
 

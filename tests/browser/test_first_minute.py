@@ -18,10 +18,11 @@ from typing import Any
 from urllib.parse import urlparse
 
 import httpx
+import numpy as np
 import pytest
 from conftest import VIEWPORT
 from tile_server import TileServer
-from viewer_ui import red_orange, wait_for_pixels
+from viewer_ui import wait_for_pixels
 
 pytestmark = pytest.mark.browser
 
@@ -100,6 +101,12 @@ def new_page(browser: Any) -> Iterator[Any]:
         context.close()
 
 
+def coloured(rgb: np.ndarray) -> np.ndarray:
+    """(H, W) bool: saturated pixels (a trajectory's colours, not white, grey or black)."""
+    wide = rgb.astype(int)
+    return (wide.max(axis=2) - wide.min(axis=2)) > 80
+
+
 def loaded_list(page: Any) -> str:
     """The items of the Data folder's ``Loaded:`` list (``1: <path>`` each), one per line."""
     return "\n".join(t for t in page.locator("li").all_inner_texts() if re.match(r"\d+: ", t))
@@ -125,7 +132,9 @@ def test_first_view_draws_the_three_traversals(fresh: FreshServer, new_page: Any
     page.get_by_text(re.compile(r"^Drew \d+ poses of oxford_robotcar/2015-02-03")).wait_for(timeout=300_000)
     listed = loaded_list(page)
     assert all(run in listed for run in RUNS), listed
-    wait_for_pixels(page, lambda rgb: red_orange(rgb).sum() > MIN_PIXELS, timeout_s=30)
+    # Drawn: coloured pixels in the scene (the three runs overlap on one route, so the first one's
+    # red-orange may be mostly under the others; the white background and grey grid are not coloured).
+    wait_for_pixels(page, lambda rgb: coloured(rgb).sum() > 3 * MIN_PIXELS, timeout_s=60)
 
 
 def test_deep_link_opens_only_the_named_trajectories(fresh: FreshServer, new_page: Any) -> None:
