@@ -43,11 +43,13 @@ from timing import machine, repeat  # noqa: E402
 from odoviz_server.curation import pipelines as curation  # noqa: E402
 from odoviz_server.curation.exports import Traversal  # noqa: E402
 from odoviz_server.curation.matching import MatchParams  # noqa: E402
+from odoviz_server.model.limits import InputLimits  # noqa: E402
 from odoviz_server.model.trajectory import Trajectory  # noqa: E402
 from odoviz_server.model.trajectory_store import TrajectoryStore  # noqa: E402
 from odoviz_server.registry import Registry, build_registry  # noqa: E402
 
 CONF = {"poses_at": "images"}
+LIMITS = InputLimits(default=1 << 40)  # the 10x file (200 MB) is over the server's default input limit
 STAGES = ("parse", "reopen", "sample", "match")
 POSE_TOL_M = 1e-9
 
@@ -101,14 +103,18 @@ class Path_:
         return self.parser.load(self.ins, self.conf)
 
     def reopen(self) -> Any:
-        loaded = TrajectoryStore(self.registry, self.cache).open(self.ins, "robotcar_ins", dict(CONF))
+        loaded = self.store().open(self.ins, "robotcar_ins", dict(CONF))
         if not loaded.from_cache:
             raise SystemExit("reopen did not come from the disk cache")
         return loaded
 
     def warm(self) -> Any:
         """Write the disk cache entry (first open) and return it."""
-        return TrajectoryStore(self.registry, self.cache).open(self.ins, "robotcar_ins", dict(CONF))
+        return self.store().open(self.ins, "robotcar_ins", dict(CONF))
+
+    def store(self) -> TrajectoryStore:
+        """A fresh store on the cache folder (nothing from memory)."""
+        return TrajectoryStore(self.registry, self.cache, input_limits=LIMITS)
 
 
 def timed(label: str, fn: Callable[[], Any], runs: int) -> Any:

@@ -8,6 +8,10 @@ that puts the current user on every request and turns away anonymous ones (docs/
   401 ``{"error": "AuthenticationRequired", ...}``, browser page requests (GET/HEAD accepting
   text/html) a 303 to ``/login?next=...``, websockets (the viewer's ``/viewer``) a close before
   accept (1008, which servers answer as HTTP 403). Only :data:`PUBLIC_PATHS` pass without a user.
+  Answers to a logged-in user are marked ``Cache-Control: private`` (and ``no-cache`` where the
+  route set nothing), so no shared cache keeps them and a browser re-asks after logout.
+* ``POST /api/auth/login`` counts attempts per user name and client address first
+  (:class:`~odoviz_server.auth.LoginLimiter`): over the budget, 429 with ``Retry-After``, no hashing.
 """
 
 from __future__ import annotations
@@ -241,7 +245,8 @@ _LOGIN_BODY = {"content": {
 async def login(request: Request) -> Response:
     """Log in with a user name and password; sets the session cookie (HttpOnly, SameSite=Lax,
     Secure over TLS). JSON bodies get 200 ``{"user": ..., "expires_at": ...}``; the login page's
-    form gets a 303 to its ``next`` (or the page again with the error, 401)."""
+    form gets a 303 to its ``next`` (or the page again with the error, 401). Too many attempts for
+    the name or from the address: 429 ``LoginThrottled`` with ``Retry-After`` (docs/auth.md)."""
     form = "application/x-www-form-urlencoded" in request.headers.get("content-type", "")
     fields = await _login_fields(request, form)
     gate = auth_gate(request)

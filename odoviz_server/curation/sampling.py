@@ -117,8 +117,8 @@ def _walk(steps: Steps, every_m: float, every_deg: float) -> list[int]:
     as the vectorised form below, but only for the K kept poses. Needs NaN-free sums (a NaN compares
     false both ways in Python, where numpy sorts it last)."""
     m = len(steps)
-    # memoryviews index as Python floats without a list copy of the arrays.
-    cum_m, cum_deg = memoryview(steps.cum_m), memoryview(steps.cum_deg)
+    # The arrays' memoryviews index as Python floats, without a list copy of the arrays.
+    cum_m, cum_deg = np.asarray(steps.cum_m).data, np.asarray(steps.cum_deg).data
     kept = [0]
     i = 0
     while True:

@@ -143,9 +143,9 @@ class Trajectory:
         """
         cache: dict[Hashable, Any] = self._derived  # type: ignore[attr-defined]
         try:
-            return cache[key]  # type: ignore[no-any-return]
+            return cache[key]
         except KeyError:
-            return cache.setdefault(key, compute())  # type: ignore[no-any-return]
+            return cache.setdefault(key, compute())
 
     def __len__(self) -> int:
         return len(self.timestamps_s)

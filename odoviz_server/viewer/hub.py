@@ -180,11 +180,8 @@ class ViewerHub:
     def _link_of(self, client_id: int) -> DeepLink:
         """The deep link the proxy put in this client's handshake (:data:`LINK_HEADER`); empty when
         there is none or it does not parse (the tab then opens as without one)."""
-        server = self._server
-        live = None if server is None else server._websock_server._live_connections.get(client_id)
-        request = getattr(live, "request", None)
         try:
-            return parse_link("" if request is None else request.headers.get(LINK_HEADER, ""))
+            return parse_link(self._handshake_header(client_id, LINK_HEADER))
         except OdovizError as e:
             log.warning("viewer: ignored a deep link: %s", e.message)
             return DeepLink()
