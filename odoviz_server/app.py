@@ -29,7 +29,6 @@ from odoviz_server.api.limits import install_limits
 from odoviz_server.api.security import install_host_origin_checks, install_rate_limits
 from odoviz_server.errors import NotFoundError
 from odoviz_server.jobs import JobRunner
-from odoviz_server.model.limits import InputLimits
 from odoviz_server.model.memo import Memo
 from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.registry import Registry, build_registry
@@ -56,10 +55,7 @@ def create_app(settings: Settings, registry: Registry | None = None) -> FastAPI:
                   description="Browse, inspect and curate trajectories of driving datasets.", lifespan=_lifespan)
     app.state.settings = settings
     app.state.registry = registry
-    app.state.store = TrajectoryStore(registry, settings.cache_dir, data_root=settings.data_root,
-                                      memory_items=settings.memory_trajectories,
-                                      memory_bytes=settings.memory_trajectory_bytes,
-                                      input_limits=InputLimits.from_settings(settings))
+    app.state.store = TrajectoryStore.from_settings(registry, settings)
     app.state.memo = Memo()
     #: Called at shutdown, last added first (with a lifespan, Starlette runs no "shutdown" handlers).
     app.state.on_shutdown = []

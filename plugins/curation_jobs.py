@@ -14,7 +14,6 @@ from odoviz_server.curation import pipelines as curation
 from odoviz_server.curation.exports import Traversal, write_export
 from odoviz_server.jobs.kinds import InputSpec, JobKind, Reporter
 from odoviz_server.model.thresholds import threshold_to_json
-from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.paths import relative_to_root
 from odoviz_server.registry import Registry
 
@@ -47,7 +46,7 @@ class SampleKind(JobKind):
         """Load (80 % of the bar), sample, write ``sampled_poses.json``; the summary names the counts."""
         env = reporter.env
         reporter.progress(0.0, "loading")
-        store = TrajectoryStore(env.registry(), env.state_dir / "cache", data_root=env.data_root)
+        store = env.store()  # the server's settings: its parser input limits, memory bounds, cache
         loaded = store.open(inputs["trajectory"], params.parser, params.conf,
                             lambda f, m: reporter.progress(0.8 * f, m))
         reporter.check_cancelled()

@@ -32,7 +32,8 @@ from odoviz_server.errors import ConfError, NotFoundError, ParseError
 from odoviz_server.htmap.global_descriptors import GlobalDescriptor
 from odoviz_server.htmap.local_features import LocalFeatureConf, local_features
 from odoviz_server.htmap.records import ImageRecord
-from odoviz_server.model.pose_images import load_image
+from odoviz_server.model.pose_images import check_pixels, load_image
+from odoviz_server.settings import DEFAULT_MAX_IMAGE_PIXELS
 
 Progress = Callable[[int, int], None]
 Cancel = Callable[[], bool]
@@ -49,28 +50,34 @@ class DescribeConf:
     Attributes:
         gdesc: the global descriptor back end (picklable: it is sent once to every worker).
         local: local feature parameters, or None for none (geometric verification off).
+        max_pixels: the most pixels (width x height, from the header) an image may have to be decoded
+            (``Settings.max_image_pixels``; a job passes its server's); more is a LimitError.
     """
 
     gdesc: GlobalDescriptor
     local: LocalFeatureConf | None = field(default_factory=LocalFeatureConf)
+    max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
 
     @property
     def needs_pixels(self) -> bool:
         return self.gdesc.needs_pixels or self.local is not None
 
 
-def read_bgr(path: Path, bayer: str | None = None) -> np.ndarray:
+def read_bgr(path: Path, bayer: str | None = None, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
     """The image at ``path`` as (H, W, 3) BGR uint8: ``cv2.imread`` (colour), or demosaiced with the
-    Bayer pattern ``bayer`` (``RGGB``, ``BGGR``, ``GBRG``, ``GRBG``) for raw mosaics.
+    Bayer pattern ``bayer`` (``RGGB``, ``BGGR``, ``GBRG``, ``GRBG``) for raw mosaics. Its size is read
+    from the header first: nothing over ``max_pixels`` is decoded.
 
     Raises:
-        NotFoundError: no such file. ParseError: OpenCV cannot decode it. ConfError: unknown pattern.
+        NotFoundError: no such file. ParseError: OpenCV cannot decode it (or its header is unreadable).
+        ConfError: unknown pattern. LimitError: more than ``max_pixels`` pixels.
     """
     path = Path(path)
     if bayer is not None:
-        return cv2.cvtColor(load_image(path, bayer), cv2.COLOR_RGB2BGR)
+        return cv2.cvtColor(load_image(path, bayer, max_pixels), cv2.COLOR_RGB2BGR)
     if not path.is_file():
         raise NotFoundError(f"{path}: no such image file")
+    check_pixels(path, max_pixels)
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise ParseError(path, "not an image OpenCV can decode")
@@ -80,7 +87,7 @@ def read_bgr(path: Path, bayer: str | None = None) -> np.ndarray:
 def describe_image(path: Path | str, image_id: int, conf: DescribeConf, bayer: str | None = None) -> ImageRecord:
     """One image's record (``name`` = ``str(path)``); the image is read only when ``conf`` needs pixels."""
     name = str(path)
-    image = read_bgr(Path(path), bayer) if conf.needs_pixels else None
+    image = read_bgr(Path(path), bayer, conf.max_pixels) if conf.needs_pixels else None
     try:
         t0 = time.perf_counter()
         gdesc = np.asarray(conf.gdesc.describe(image if conf.gdesc.needs_pixels else None, name, image_id),

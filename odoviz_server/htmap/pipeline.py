@@ -45,6 +45,7 @@ from odoviz_server.htmap.records import ImageRecord
 from odoviz_server.htmap.verify import knn2_hamming, verify_records
 from odoviz_server.io.atomic import write_atomic
 from odoviz_server.io.confined import ConfinedFiles
+from odoviz_server.settings import DEFAULT_MAX_IMAGE_PIXELS
 
 SWEEP_PARAMS = ("t_inliers", "t_loop")
 SUMMARY_FILE = "summary.json"
@@ -158,7 +159,7 @@ def run_htmap(images: Sequence[str | Path], *, names: Sequence[str] | None = Non
               progress: Progress | None = None, cancelled: Callable[[], bool] | None = None,
               log: Callable[[str], None] | None = None, sweep_param: str = "t_inliers",
               loops_format: str = "sparse", include_active: bool = False,
-              map_chunks: ChunkMap | None = None) -> dict[str, Any]:
+              map_chunks: ChunkMap | None = None, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> dict[str, Any]:
     """Run HTMap on a sequence of images and evaluate it; returns the JSON-able summary.
 
     Args:
@@ -178,6 +179,8 @@ def run_htmap(images: Sequence[str | Path], *, names: Sequence[str] | None = Non
         include_active: count the active location in FPLC.
         map_chunks: describes the images through it instead of ``workers`` processes (a job's
             ``env.map_chunks`` on a Ray cluster; the same records in the same order).
+        max_pixels: the most pixels an image may have (``Settings.max_image_pixels``), read from its
+            header before decoding; more is a LimitError naming the image and the setting.
 
     Raises:
         ConfError: bad parameters or sweep, no images. ParseError: a ground truth of another length.
@@ -195,7 +198,7 @@ def run_htmap(images: Sequence[str | Path], *, names: Sequence[str] | None = Non
     gdesc = _descriptor(descriptor)
     gt = _ground_truth(ground_truth, len(paths))
     local = base.verification or base.image_likelihood == "tfidf"
-    conf = DescribeConf(gdesc, LocalFeatureConf(max_total_kps=base.max_total_kps) if local else None)
+    conf = DescribeConf(gdesc, LocalFeatureConf(max_total_kps=base.max_total_kps) if local else None, max_pixels)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=".htmap-records-", dir=workdir) as spill:

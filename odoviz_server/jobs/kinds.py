@@ -19,6 +19,7 @@ from pydantic import BaseModel, ValidationError
 from odoviz_server.errors import ConfError, MissingExtraError, OdovizError
 from odoviz_server.io.confined import ConfinedFiles
 from odoviz_server.jobs.job_refs import JobRef
+from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.paths import resolve_in_root
 from odoviz_server.settings import Settings
 
@@ -144,6 +145,8 @@ class JobEnv:
     registry_factory: RegistryFactory | None = None
     registry_cache: dict[tuple[Path, ...], Any] = field(default_factory=dict, compare=False, repr=False)
     chunk_map: ChunkMap | None = field(default=None, compare=False, repr=False)
+    #: The store :meth:`store` built: one per env, i.e. per job in a worker (:meth:`sharing` starts empty).
+    store_cache: dict[str, TrajectoryStore] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def distributed(self) -> bool:
@@ -197,9 +200,21 @@ class JobEnv:
             self.registry_cache[key] = self.registry_factory(key)
         return self.registry_cache[key]
 
+    def store(self) -> TrajectoryStore:
+        """The trajectory store a job loads through, built from the server's settings like the app's
+        (:meth:`TrajectoryStore.from_settings`: its disk cache, data root, memory bounds and parser
+        input limits), so a job refuses what the server refuses. Built on first use, then reused.
+
+        Raises:
+            ConfError: the runner was given no ``registry_factory`` (from :meth:`registry`).
+        """
+        if "store" not in self.store_cache:
+            self.store_cache["store"] = TrajectoryStore.from_settings(self.registry(), self.settings)
+        return self.store_cache["store"]
+
     def sharing(self, cache: dict[tuple[Path, ...], Any]) -> JobEnv:
-        """This env with ``cache`` as its registry cache (the worker's one per process)."""
-        return replace(self, registry_cache=cache)
+        """This env with ``cache`` as its registry cache (the worker's one per process) and a store of its own."""
+        return replace(self, registry_cache=cache, store_cache={})
 
 
 @dataclass(frozen=True)

@@ -45,7 +45,7 @@ from odoviz_server.model.parser_base import Parser, Progress, no_progress
 from odoviz_server.model.summary import summarize
 from odoviz_server.model.trajectory import Trajectory
 from odoviz_server.paths import relative_to_root
-from odoviz_server.settings import DEFAULT_MEMORY_TRAJECTORY_BYTES
+from odoviz_server.settings import DEFAULT_MEMORY_TRAJECTORY_BYTES, Settings
 
 try:  # POSIX; elsewhere only the in-process lock protects a key
     import fcntl
@@ -200,6 +200,16 @@ class TrajectoryStore:
         self._key_locks: dict[str, threading.Lock] = {}
         self._memory: OrderedDict[str, LoadedTrajectory] = OrderedDict()
         self._known: dict[str, _Record] = {}
+
+    @classmethod
+    def from_settings(cls, registry: ParserLookup, settings: Settings) -> TrajectoryStore:
+        """The store a server with ``settings`` uses (the app's and every job's, so a job never loads
+        with looser limits than the server): its disk cache ``settings.cache_dir``, confined to
+        ``settings.data_root``, memory bounds ``memory_trajectories`` / ``memory_trajectory_bytes``
+        and the parser input limits (:meth:`InputLimits.from_settings`)."""
+        return cls(registry, settings.cache_dir, data_root=settings.data_root,
+                   memory_items=settings.memory_trajectories, memory_bytes=settings.memory_trajectory_bytes,
+                   input_limits=InputLimits.from_settings(settings))
 
     # -- public ------------------------------------------------------------------------------
     def open(self, path: Path, parser: str | None = None, conf: dict[str, Any] | None = None,

@@ -27,6 +27,7 @@ from odoviz_server.curation.exports import Traversal, default_camera
 from odoviz_server.curation.locations import Item, LocationClasses
 from odoviz_server.errors import ConfError
 from odoviz_server.model.pose_images import load_image
+from odoviz_server.settings import DEFAULT_MAX_IMAGE_PIXELS
 from odoviz_server.training.augment import resize
 
 
@@ -124,10 +125,12 @@ def evaluation_set(name: str, classes: LocationClasses, split: Split, g_minus: i
 
 @dataclass(frozen=True)
 class Sources:
-    """How to read each traversal's images: absolute path of an item's image, Bayer pattern."""
+    """How to read each traversal's images: absolute path of an item's image, Bayer pattern, and the
+    most pixels an image may have to be decoded (``Settings.max_image_pixels``; more: LimitError)."""
 
     data_root: Path
     bayer: tuple[str | None, ...]  # per traversal index
+    max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
 
     def path(self, item: Item) -> Path:
         if item.image is None:
@@ -184,7 +187,7 @@ class ImageLoader:
                 self._cache.move_to_end(key)
                 return hit
         start = time.perf_counter()
-        image = resize(load_image(Path(key), self.sources.pattern(item)), self.work_size)
+        image = resize(load_image(Path(key), self.sources.pattern(item), self.sources.max_pixels), self.work_size)
         with self._lock:
             self.decode_s += time.perf_counter() - start
             if key not in self._cache:

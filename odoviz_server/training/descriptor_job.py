@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -24,6 +24,7 @@ from odoviz_server.curation.matching import MatchParams
 from odoviz_server.errors import ConfError
 from odoviz_server.io.atomic import write_atomic
 from odoviz_server.paths import relative_to_root
+from odoviz_server.settings import DEFAULT_MAX_IMAGE_PIXELS
 from odoviz_server.training import checkpoints as ck
 from odoviz_server.training.augment import Augment, augment
 from odoviz_server.training.cancelled import TrainingCancelled
@@ -47,6 +48,9 @@ from odoviz_server.training.torch_support import (
     set_threads,
 )
 
+if TYPE_CHECKING:
+    from odoviz_server.model.trajectory_store import TrajectoryStore
+
 Progress = Callable[[float, str], None]
 CURVE = "curve.json"
 MODEL = "model.pt"
@@ -68,11 +72,14 @@ class Prepared:
 
 
 def load_traversals(registry: Any, state_dir: Path, data_root: Path, paths: Sequence[Path], parser: str | None,
-                    conf: dict[str, Any] | None, progress: Progress) -> list[Traversal]:
-    """Each trajectory file through the server's trajectory cache (``state_dir/cache``)."""
+                    conf: dict[str, Any] | None, progress: Progress, *,
+                    store: TrajectoryStore | None = None) -> list[Traversal]:
+    """Each trajectory file through ``store`` (a job passes its env's, built from the server's
+    settings and limits), else a store with default limits on the trajectory cache ``state_dir/cache``."""
     from odoviz_server.model.trajectory_store import TrajectoryStore
 
-    store = TrajectoryStore(registry, state_dir / "cache", data_root=data_root)
+    if store is None:
+        store = TrajectoryStore(registry, state_dir / "cache", data_root=data_root)
     out = []
     for k, path in enumerate(paths):
         out.append(Traversal.of(store.open(Path(path), parser, conf, _share_of(progress, k, len(paths), Path(path).name))))
@@ -85,9 +92,9 @@ def _share_of(progress: Progress, k: int, n: int, name: str) -> Progress:
 
 
 def prepare(params: TrainDescriptorParams, traversals: Sequence[Traversal], data_root: Path,
-            progress: Progress) -> Prepared:
+            progress: Progress, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> Prepared:
     """Location classes of the reference (``traversals[0]``) and the others, the splits, the training
-    batch sampler and the evaluation sets.
+    batch sampler and the evaluation sets (images over ``max_pixels`` are refused when read).
 
     Raises:
         ConfError: a traversal without images, too few classes for the splits, or a training split
@@ -110,7 +117,7 @@ def prepare(params: TrainDescriptorParams, traversals: Sequence[Traversal], data
                         f"{splits['train'].hi - 1}) cannot fill a batch: {e.message}") from None
     evals = {name: evaluation_set(name, classes, splits[name], params.g_minus, params.eval_classes,
                                   params.eval_per_class, params.seed) for name in ("val", "test")}
-    sources = Sources(data_root, bayer_patterns(traversals, params.camera))
+    sources = Sources(data_root, bayer_patterns(traversals, params.camera), max_pixels)
     data = {"traversals": [relative_to_root(data_root, t.path) for t in traversals],
             "classes": len(classes), "locations": classes.n_locations,
             "images": int(classes.sizes().sum()), "splits": {k: s.to_dict() for k, s in splits.items()},
@@ -122,8 +129,11 @@ def prepare(params: TrainDescriptorParams, traversals: Sequence[Traversal], data
 def run_training(params: TrainDescriptorParams, reference: Path, others: Sequence[Path], weights: Path | None,
                  workdir: Path, data_root: Path, state_dir: Path, registry: Any, *,
                  progress: Progress, log: Callable[[str], None],
-                 cancelled: Callable[[], bool] = lambda: False) -> dict[str, Any]:
-    """Train as ``params`` say; write the review files, ``curve.json`` and ``model.pt`` into ``workdir``
+                 cancelled: Callable[[], bool] = lambda: False,
+                 store: TrajectoryStore | None = None,
+                 max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> dict[str, Any]:
+    """Train as ``params`` say (trajectories loaded through ``store``, see :func:`load_traversals`; no
+    image over ``max_pixels``, ``Settings.max_image_pixels``, is decoded); write the review files, ``curve.json`` and ``model.pt`` into ``workdir``
     and the checkpoint beside it; return the job's summary.
 
     Raises:
@@ -137,9 +147,10 @@ def run_training(params: TrainDescriptorParams, reference: Path, others: Sequenc
         ck.find_job_checkpoint(state_dir, params.resume_from))
     progress(0.0, "loading the traversals")
     traversals = load_traversals(registry, state_dir, data_root, [reference, *others], params.parser, params.conf,
-                                 lambda f, m: progress(PREPARING * 0.5 * f, m))
+                                 lambda f, m: progress(PREPARING * 0.5 * f, m), store=store)
     progress(PREPARING * 0.5, "matching the traversals and building location classes")
-    prep = prepare(params, traversals, data_root, lambda f, m: progress(PREPARING * (0.5 + 0.5 * f), m))
+    prep = prepare(params, traversals, data_root, lambda f, m: progress(PREPARING * (0.5 + 0.5 * f), m),
+                   max_pixels)
     log(f"{prep.data['classes']} location classes ({prep.data['locations']} locations, {prep.data['images']} images) "
         f"from {len(traversals)} traversals; splits "
         + ", ".join(f"{k} {s.lo}-{s.hi - 1}" for k, s in prep.splits.items() if len(s)))

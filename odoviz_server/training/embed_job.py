@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -27,8 +27,12 @@ from odoviz_server.io.atomic import atomic_file
 from odoviz_server.model.pose_images import PoseImageRef, pose_image_ref
 from odoviz_server.model.thresholds import threshold_to_json
 from odoviz_server.paths import relative_to_root
+from odoviz_server.settings import DEFAULT_MAX_IMAGE_PIXELS
 from odoviz_server.training.params import EmbedParams
 from odoviz_server.training.torch_support import describe_device, pick_device, require_torch, set_threads
+
+if TYPE_CHECKING:
+    from odoviz_server.model.trajectory_store import TrajectoryStore
 
 #: ``map(fn, items, chunk_size, cancelled) -> fn(chunk) per chunk, in order`` (a job's ``env.map_chunks``).
 ChunkMap = Callable[..., Iterator[Any]]
@@ -46,8 +50,11 @@ def check_model_source(params: EmbedParams, has_model_input: bool) -> None:
 
 def run_embed(params: EmbedParams, trajectory: Path, model: Path, workdir: Path, data_root: Path,
               state_dir: Path, registry: Any, *, progress: Progress, log: Callable[[str], None],
-              cancelled: Callable[[], bool] = lambda: False, map_chunks: ChunkMap | None = None) -> dict[str, Any]:
+              cancelled: Callable[[], bool] = lambda: False, map_chunks: ChunkMap | None = None,
+              store: TrajectoryStore | None = None, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> dict[str, Any]:
     """Describe the trajectory's sampled images; write ``descriptors.npz`` and ``sampled_poses.json``.
+    The trajectory is loaded through ``store`` (a job passes its env's, with the server's limits), else
+    a store with default limits on ``state_dir/cache``; an image over ``max_pixels`` is a LimitError.
 
     Returns:
         the summary: file, count, dim, trajectory, parser, camera, sampling, device, and the time per
@@ -63,7 +70,8 @@ def run_embed(params: EmbedParams, trajectory: Path, model: Path, workdir: Path,
     path = Path(model)
     embedder = load_embedder(path, device)
     progress(0.0, "loading the trajectory")
-    store = TrajectoryStore(registry, state_dir / "cache", data_root=data_root)
+    if store is None:
+        store = TrajectoryStore(registry, state_dir / "cache", data_root=data_root)
     loaded = store.open(trajectory, params.parser, params.conf, lambda f, m: progress(0.05 * f, m))
     traversal = Traversal.of(loaded)
     if params.all_poses:
@@ -83,7 +91,8 @@ def run_embed(params: EmbedParams, trajectory: Path, model: Path, workdir: Path,
     out, decode_s, model_s = [], 0.0, 0.0
     # One batch per chunk: in this process one after the other, or as tasks across a Ray cluster
     # (map_chunks, docs/cluster.md); the batches are the same either way, so are the descriptors.
-    batches = (map_chunks or _one_by_one)(partial(embed_batch, str(path), params), refs, params.batch_size, cancelled)
+    batches = (map_chunks or _one_by_one)(partial(embed_batch, str(path), params, max_pixels=max_pixels), refs,
+                                          params.batch_size, cancelled)
     for y, batch_decode_s, batch_model_s in batches:
         out.append(y)
         decode_s, model_s = decode_s + batch_decode_s, model_s + batch_model_s
@@ -124,8 +133,10 @@ def _remember(model_path: str, device: Any, embedder: Any) -> None:
     _EMBEDDERS[_key(model_path, device)] = embedder
 
 
-def embed_batch(model_path: str, params: EmbedParams, refs: list[PoseImageRef]) -> tuple[np.ndarray, float, float]:
-    """One batch: ((B, D) float32 descriptors, decode+resize seconds summed over images, model seconds).
+def embed_batch(model_path: str, params: EmbedParams, refs: list[PoseImageRef],
+                max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> tuple[np.ndarray, float, float]:
+    """One batch: ((B, D) float32 descriptors, decode+resize seconds summed over images, model seconds);
+    an image over ``max_pixels`` pixels is a LimitError (its header is read, nothing decoded).
 
     Runs wherever ``map_chunks`` sends it (a Ray task on another node too): the model is loaded once
     per process, with the job's device and thread settings.
@@ -143,7 +154,7 @@ def embed_batch(model_path: str, params: EmbedParams, refs: list[PoseImageRef]) 
 
     def decode(ref: PoseImageRef) -> tuple[np.ndarray, float]:
         start = time.perf_counter()
-        image = embedder.decode(ref)
+        image = embedder.decode(ref, max_pixels)
         return image, time.perf_counter() - start
 
     with ThreadPoolExecutor(max(params.workers, 1)) as pool:

@@ -19,6 +19,7 @@ import numpy as np
 
 from odoviz_server.errors import ConfError, NotFoundError
 from odoviz_server.model.pose_images import PoseImageRef, load_image
+from odoviz_server.settings import DEFAULT_MAX_IMAGE_PIXELS
 from odoviz_server.training.augment import resize
 from odoviz_server.training.torch_support import require_torch
 
@@ -32,13 +33,14 @@ class Embedder:
 
     Attributes:
         net: (B, 3, H, W) float tensor in [0, 1] -> (B, D) unit-length descriptors, in eval mode.
-        decode: an image reference -> (H, W, 3) RGB uint8 at the model's input size.
+        decode: (an image reference, the most pixels it may have) -> (H, W, 3) RGB uint8 at the model's
+            input size; LimitError over the limit (read from the header, nothing decoded).
         source: ``"descriptor_model"`` or ``"vae_encoder"``.
         info: what the model file records (its training's summary).
     """
 
     net: Any
-    decode: Callable[[PoseImageRef], np.ndarray]
+    decode: Callable[[PoseImageRef, int], np.ndarray]
     source: str
     info: dict[str, Any]
 
@@ -71,8 +73,8 @@ def load_embedder(path: Path, device: Any) -> Embedder:
     if found == MODEL_FORMAT:
         net, size, info = load_model(path, device)
 
-        def decode_resized(ref: PoseImageRef) -> np.ndarray:
-            return resize(load_image(ref.path, ref.bayer), size)  # type: ignore[arg-type]
+        def decode_resized(ref: PoseImageRef, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
+            return resize(load_image(ref.path, ref.bayer, max_pixels), size)  # type: ignore[arg-type]
 
         return Embedder(net, decode_resized, "descriptor_model", info)
     from odoviz_server.training.vae import WEIGHTS_FORMAT, VAEEncoder, load_vae
@@ -90,8 +92,8 @@ def load_embedder(path: Path, device: Any) -> Embedder:
     def unit_mu(x: Any) -> Any:
         return torch.nn.functional.normalize(encoder(x), dim=1)
 
-    def decode_square(ref: PoseImageRef) -> np.ndarray:
-        return load_square(ref.path, side, ref.bayer)  # type: ignore[arg-type]
+    def decode_square(ref: PoseImageRef, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
+        return load_square(ref.path, side, ref.bayer, max_pixels)  # type: ignore[arg-type]
 
     return Embedder(unit_mu, decode_square, "vae_encoder", {**info, "image_size": side,
                                                             "latent_dim": vae.config.latent_dim})

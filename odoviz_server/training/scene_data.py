@@ -22,6 +22,7 @@ from odoviz_server.errors import ConfError
 from odoviz_server.model.pose_images import default_camera, load_image, pose_image_ref
 from odoviz_server.model.thresholds import threshold_to_json
 from odoviz_server.paths import relative_to_root
+from odoviz_server.settings import DEFAULT_MAX_IMAGE_PIXELS
 
 Progress = Callable[[float, str], None]
 
@@ -91,22 +92,26 @@ def bayer_of(loaded: Any, camera: str | None) -> str | None:
     return getattr(loaded.parser, "bayer_patterns", {}).get(cam) if cam else None
 
 
-def load_square(path: Path, size: int, bayer: str | None = None) -> np.ndarray:
-    """The image at ``path`` as (size, size, 3) RGB uint8, squashed (aspect not kept, area interpolation)."""
-    rgb = load_image(path, bayer)
+def load_square(path: Path, size: int, bayer: str | None = None,
+                max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
+    """The image at ``path`` as (size, size, 3) RGB uint8, squashed (aspect not kept, area interpolation);
+    LimitError when it has more than ``max_pixels`` pixels (read from its header, nothing decoded)."""
+    rgb = load_image(path, bayer, max_pixels)
     interpolation = cv2.INTER_AREA if min(rgb.shape[:2]) >= size else cv2.INTER_LINEAR
     return cv2.resize(rgb, (size, size), interpolation=interpolation)
 
 
 def load_images(paths: Sequence[Path], size: int, bayers: Sequence[str | None] | None = None, *,
                 workers: int = 4, progress: Progress = _quiet,
-                cancelled: Callable[[], bool] = lambda: False) -> np.ndarray:
+                cancelled: Callable[[], bool] = lambda: False,
+                max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
     """(N, size, size, 3) RGB uint8 of ``paths``, decoded by ``workers`` threads (OpenCV releases the GIL).
 
     Args:
         bayers: each image's Bayer pattern (None: none are raw).
+        max_pixels: the most pixels one image may have (``Settings.max_image_pixels``).
     Raises:
-        ConfError: no paths. NotFoundError / ParseError: from :func:`load_image`.
+        ConfError: no paths. NotFoundError / ParseError / LimitError: from :func:`load_image`.
         InterruptedError: ``cancelled()`` turned true (checked every 64 images).
     """
     if not paths:
@@ -115,7 +120,7 @@ def load_images(paths: Sequence[Path], size: int, bayers: Sequence[str | None] |
     patterns = list(bayers) if bayers is not None else [None] * len(paths)
 
     def one(i: int) -> None:
-        out[i] = load_square(Path(paths[i]), size, patterns[i])
+        out[i] = load_square(Path(paths[i]), size, patterns[i], max_pixels)
 
     with ThreadPoolExecutor(max(1, workers)) as pool:
         for start in range(0, len(paths), 64):

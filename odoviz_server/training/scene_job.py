@@ -12,13 +12,17 @@ import json
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from odoviz_server.errors import ConfError
 from odoviz_server.io.atomic import write_atomic
 from odoviz_server.paths import relative_to_root
+from odoviz_server.settings import DEFAULT_MAX_IMAGE_PIXELS
 from odoviz_server.training.cancelled import TrainingCancelled
 from odoviz_server.training.scene_params import TrainSceneClassifierParams, TrainVAEParams
+
+if TYPE_CHECKING:
+    from odoviz_server.model.trajectory_store import TrajectoryStore
 
 Progress = Callable[[float, str], None]
 #: Shares of the progress bar: loading trajectories, decoding images; training has the rest.
@@ -30,8 +34,11 @@ PREDICTIONS_FILE = "predictions.csv"
 
 def run_train_vae(params: TrainVAEParams, trajectories: Sequence[Path], workdir: Path, data_root: Path,
                   state_dir: Path, registry: Any, *, progress: Progress, log: Callable[[str], None],
-                  cancelled: Callable[[], bool]) -> dict[str, Any]:
-    """Train a (DIP-)VAE on the images of ``trajectories`` (absolute paths inside ``data_root``).
+                  cancelled: Callable[[], bool], store: TrajectoryStore | None = None,
+                  max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> dict[str, Any]:
+    """Train a (DIP-)VAE on the images of ``trajectories`` (absolute paths inside ``data_root``), loaded
+    through ``store`` (a job passes its env's, with the server's limits; None: default limits); an image
+    over ``max_pixels`` (``Settings.max_image_pixels``) is a LimitError, never decoded.
 
     Returns:
         The job summary (docs/scene_descriptors.md, "train_vae").
@@ -43,7 +50,8 @@ def run_train_vae(params: TrainVAEParams, trajectories: Sequence[Path], workdir:
 
     require_torch("job kind 'train_vae'")
     with torch_threads(params.threads):
-        return _train_vae(params, trajectories, workdir, data_root, state_dir, registry, progress, log, cancelled)
+        return _train_vae(params, trajectories, workdir, data_root, state_dir, registry, progress, log, cancelled,
+                          store, max_pixels)
 
 
 @contextmanager
@@ -63,7 +71,8 @@ def torch_threads(threads: int | None) -> Iterator[None]:
 
 def _train_vae(params: TrainVAEParams, trajectories: Sequence[Path], workdir: Path, data_root: Path,
                state_dir: Path, registry: Any, progress: Progress, log: Callable[[str], None],
-               cancelled: Callable[[], bool]) -> dict[str, Any]:
+               cancelled: Callable[[], bool], store: TrajectoryStore | None = None,
+               max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> dict[str, Any]:
     from odoviz_server.training import checkpoints
     from odoviz_server.training.dip import LossConfig
     from odoviz_server.training.scene_data import split_indices
@@ -81,8 +90,9 @@ def _train_vae(params: TrainVAEParams, trajectories: Sequence[Path], workdir: Pa
     if params.resume_from is not None:
         path = checkpoints.find_job_checkpoint(state_dir, params.resume_from)
         resume, best = checkpoints.load_checkpoint(path), path.parent / BEST_FILE
-    sources, paths, bayers = _traversal_images(params, trajectories, data_root, state_dir, registry, progress, log)
-    images = _decode(paths, params.image_size, bayers, params.workers, progress, cancelled)
+    sources, paths, bayers = _traversal_images(params, trajectories, data_root, state_dir, registry, progress, log,
+                                               store=store)
+    images = _decode(paths, params.image_size, bayers, params.workers, progress, cancelled, max_pixels)
     split = split_indices(len(images), params.validation_fraction, params.seed)
     _write_image_list(workdir / IMAGES_FILE, paths, split, data_root)
     model = VAEConfig(image_size=params.image_size, latent_dim=params.latent_dim, width=params.width)
@@ -105,12 +115,15 @@ def _train_vae(params: TrainVAEParams, trajectories: Sequence[Path], workdir: Pa
 
 def _traversal_images(params: TrainVAEParams, trajectories: Sequence[Path], data_root: Path, state_dir: Path,
                       registry: Any, progress: Progress,
-                      log: Callable[[str], None]) -> tuple[list[dict[str, Any]], list[Path], list[str | None]]:
-    """(per-traversal summaries, image paths, their Bayer patterns) of every trajectory, in order."""
+                      log: Callable[[str], None], *,
+                      store: TrajectoryStore | None = None) -> tuple[list[dict[str, Any]], list[Path], list[str | None]]:
+    """(per-traversal summaries, image paths, their Bayer patterns) of every trajectory, in order, loaded
+    through ``store`` (None: one with default limits on ``state_dir/cache``)."""
     from odoviz_server.model.trajectory_store import TrajectoryStore
     from odoviz_server.training.scene_data import bayer_of, traversal_images
 
-    store = TrajectoryStore(registry, Path(state_dir) / "cache", data_root=data_root)
+    if store is None:
+        store = TrajectoryStore(registry, Path(state_dir) / "cache", data_root=data_root)
     sources, paths, bayers = [], [], []
     share = LOADING / len(trajectories)
     for k, trajectory in enumerate(trajectories):
@@ -133,11 +146,11 @@ def _scaled(progress: Progress, start: float, share: float) -> Progress:
 
 
 def _decode(paths: Sequence[Path], size: int, bayers: Sequence[str | None] | None, workers: int,
-            progress: Progress, cancelled: Callable[[], bool]) -> Any:
+            progress: Progress, cancelled: Callable[[], bool], max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> Any:
     from odoviz_server.training.scene_data import load_images
 
     try:
-        return load_images(paths, size, bayers, workers=workers, cancelled=cancelled,
+        return load_images(paths, size, bayers, workers=workers, cancelled=cancelled, max_pixels=max_pixels,
                            progress=lambda f, m: progress(LOADING + (DECODING - LOADING) * f, m))
     except InterruptedError as e:
         raise TrainingCancelled(str(e)) from None

@@ -115,6 +115,7 @@ class HTMapKind(JobKind):
                                 ground_truth=inputs.get("ground_truth"), margin=params.margin, t_ci=params.t_ci,
                                 workers=params.workers, cancelled=reporter.cancelled, log=reporter.log,
                                 map_chunks=reporter.env.map_chunks if reporter.env.distributed else None,
+                                max_pixels=reporter.env.settings.max_image_pixels,
                                 progress=lambda f, m: reporter.progress(LOADING + (1 - LOADING) * f, m))
         except MappingCancelled as e:
             raise JobCancelled(e.message) from None
@@ -174,11 +175,10 @@ def sampled_frames(params: HTMapJobParams, trajectory: Path, reporter: Reporter,
     from odoviz_server.curation import pipelines as curation
     from odoviz_server.curation.exports import Traversal, write_export
     from odoviz_server.model.pose_images import pose_image_ref
-    from odoviz_server.model.trajectory_store import TrajectoryStore
     from odoviz_server.paths import relative_to_root
 
     env = reporter.env
-    store = TrajectoryStore(env.registry(), env.state_dir / "cache", data_root=env.data_root)
+    store = env.store()  # the server's settings: its parser input limits, memory bounds, cache
     loaded = store.open(trajectory, params.parser, None, lambda f, m: reporter.progress(LOADING * f, m))
     traversal = Traversal.of(loaded)
     kept = curation.sample(traversal, params.every_m, params.every_deg)

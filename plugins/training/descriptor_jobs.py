@@ -45,7 +45,8 @@ class TrainDescriptorKind(JobKind):
         try:
             return run_training(params, inputs["reference"], others, inputs.get("weights"), workdir,
                                 reporter.env.data_root, reporter.env.state_dir, reporter.env.registry(),
-                                progress=reporter.progress, log=reporter.log, cancelled=reporter.cancelled)
+                                progress=reporter.progress, log=reporter.log, cancelled=reporter.cancelled,
+                                store=reporter.env.store(), max_pixels=reporter.env.settings.max_image_pixels)
         except TrainingCancelled as e:
             raise JobCancelled(e.message) from None
 
@@ -81,6 +82,7 @@ class EmbedKind(JobKind):
             return run_embed(params, inputs["trajectory"], model, workdir, reporter.env.data_root,
                              reporter.env.state_dir, reporter.env.registry(), progress=reporter.progress,
                              log=reporter.log, cancelled=reporter.cancelled,
-                             map_chunks=reporter.env.map_chunks if reporter.env.distributed else None)
+                             map_chunks=reporter.env.map_chunks if reporter.env.distributed else None,
+                             store=reporter.env.store(), max_pixels=reporter.env.settings.max_image_pixels)
         except TrainingCancelled as e:
             raise JobCancelled(e.message) from None

@@ -40,7 +40,8 @@ class TrainVAEKind(JobKind):
         env = reporter.env
         try:
             return run_train_vae(params, trajectories, workdir, env.data_root, env.state_dir, env.registry(),
-                                 progress=reporter.progress, log=reporter.log, cancelled=reporter.cancelled)
+                                 progress=reporter.progress, log=reporter.log, cancelled=reporter.cancelled,
+                                 store=env.store(), max_pixels=env.settings.max_image_pixels)
         except TrainingCancelled as e:
             raise JobCancelled(e.message) from None
 
