@@ -6,18 +6,32 @@ integer JSON cannot carry, parameters over ``Settings.max_job_params_bytes``) is
 Parameters are recognised by name, as every built-in kind names them: ``parser`` (a registry name),
 ``conf`` (that parser's conf) and ``camera`` (one of its cameras). Without ``parser`` the parser is
 the one detected on the trajectory inputs (:data:`TRAJECTORY_INPUTS`), as the job itself would.
+
+:func:`submit_checked` is the one checked way in: ``POST /api/jobs`` (``api/job_submit.py``) and the
+viewer's panels (``viewer/panel_jobs.py``) both submit through it, so a job from a tab meets the same
+checks and the same per-user queue cap as one from the API.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import threading
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import orjson
 
-from odoviz_server.errors import ConfError, LimitError
+from odoviz_server.errors import ConfError, LimitError, QueueFullError
+from odoviz_server.jobs.kinds import plain_params, resolve_inputs
 from odoviz_server.model.parser_base import Parser
+
+if TYPE_CHECKING:
+    from odoviz_server.jobs.job_store import JobRecord
+    from odoviz_server.jobs.runner import JobRunner
+
+#: The queue count and the submission hold it together, so concurrent submissions (API requests and
+#: viewer tabs alike) cannot overshoot ``Settings.max_queued_jobs``.
+_SUBMIT_LOCK = threading.Lock()
 
 #: Inputs that name a trajectory file (the others are weights, descriptors, ground truths, models).
 TRAJECTORY_INPUTS = ("trajectory", "reference", "other")
@@ -79,3 +93,33 @@ def check_parser_params(kind: str, params: Any, inputs: Mapping[str, str], parse
         if camera is not None and parser.cameras and camera not in parser.cameras:
             raise ConfError(f"job kind {kind!r}: params.camera: parser {parser.name!r} has no camera {camera!r} "
                             f"(cameras: {', '.join(parser.cameras)})")
+
+
+def submit_checked(runner: JobRunner, parsers: ParserLookup | None, kind: str, params: Mapping[str, Any],
+                   inputs: Mapping[str, str] | Sequence[str], submitted_by: str | None) -> JobRecord:
+    """Check a submission, then ``runner.submit`` it; the queued record.
+
+    In order: the kind and its parameters (as the runner checks them), parameters JSON can store and
+    no larger than ``Settings.max_job_params_bytes``, the inputs, the ``parser``/``conf``/``camera``
+    parameters (skipped when ``parsers`` is None), then the submitter's queue: at most
+    ``Settings.max_queued_jobs`` queued jobs per user (one shared bucket without accounts).
+
+    Raises:
+        ConfError / UnknownParserError (422), LimitError (413), QueueFullError (429), and whatever
+        :meth:`JobRunner.submit` raises.
+    """
+    settings = runner.settings
+    job = runner.kind(kind)
+    raw = plain_params(dict(params))
+    params_json(raw, settings.max_job_params_bytes)
+    parsed = job.parse_params(raw)
+    _, absolute = resolve_inputs(job, inputs, settings.data_root)
+    if parsers is not None:
+        check_parser_params(kind, parsed, absolute, parsers)
+    with _SUBMIT_LOCK:
+        queued = sum(1 for r in runner.list(("queued",), limit=1_000_000) if r.submitted_by == submitted_by)
+        if queued >= settings.max_queued_jobs:
+            who = f"user {submitted_by!r}" if submitted_by else "the server (no accounts: one shared queue)"
+            raise QueueFullError(f"a new job ({queued} already queued for {who})", settings.max_queued_jobs,
+                                 "max_queued_jobs", "ODOVIZ_MAX_QUEUED_JOBS", "queued jobs")
+        return runner.submit(kind, params, inputs, submitted_by)

@@ -9,16 +9,13 @@ it from the API, the CLI or the tab; others get Forbidden (403) there as on the 
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from odoviz_server.auth import Forbidden, User, may_modify
-from odoviz_server.errors import QueueFullError
 from odoviz_server.jobs import JobRunner
 from odoviz_server.jobs.job_store import JobRecord
-
-_QUEUE_LOCK = threading.Lock()  # the queue count and the submission, together (no overshoot from tabs)
+from odoviz_server.jobs.submit_checks import ParserLookup, submit_checked
 
 
 class PanelJobs(JobRunner):
@@ -29,8 +26,9 @@ class PanelJobs(JobRunner):
     of this module), and attributes (``settings``, ``store`` ...) are read from it.
     """
 
-    def __init__(self, runner: JobRunner, user: User | None) -> None:  # no super(): a view, not a runner
-        self._runner, self.user = runner, user
+    def __init__(self, runner: JobRunner, user: User | None,
+                 parsers: ParserLookup | None = None) -> None:  # no super(): a view, not a runner
+        self._runner, self.user, self.parsers = runner, user, parsers
 
     def __getattr__(self, name: str) -> Any:
         if name == "_runner":  # not yet set (e.g. while unpickling): no recursion
@@ -40,20 +38,15 @@ class PanelJobs(JobRunner):
     def submit(self, kind: str, params: Mapping[str, Any] | None = None,
                inputs: Mapping[str, str] | Sequence[str] | None = None, submitted_by: str | None = None) -> JobRecord:
         """:meth:`JobRunner.submit` as the tab's user (``submitted_by`` is ignored when the tab has
-        one: a panel cannot submit for someone else), within ``Settings.max_queued_jobs``.
+        one: a panel cannot submit for someone else), through the same checks and per-user queue cap
+        as ``POST /api/jobs`` (:func:`~odoviz_server.jobs.submit_checks.submit_checked`).
 
         Raises:
-            QueueFullError (429): the user's queue is full; and whatever ``JobRunner.submit`` raises.
+            QueueFullError (429), ConfError (422), LimitError (413), and whatever ``JobRunner.submit``
+            raises.
         """
         who = self.user.name if self.user is not None else submitted_by
-        cap = self._runner.settings.max_queued_jobs
-        with _QUEUE_LOCK:
-            queued = sum(1 for r in self._runner.list(("queued",), limit=1_000_000) if r.submitted_by == who)
-            if queued >= cap:
-                owner = f"user {who!r}" if who else "the server (no accounts: one shared queue)"
-                raise QueueFullError(f"a new job ({queued} already queued for {owner})", cap,
-                                     "max_queued_jobs", "ODOVIZ_MAX_QUEUED_JOBS", "queued jobs")
-            return self._runner.submit(kind, params, inputs, who)
+        return submit_checked(self._runner, self.parsers, kind, params or {}, inputs or {}, who)
 
     def cancel(self, job_id: str) -> JobRecord:
         """:meth:`JobRunner.cancel`; Forbidden unless the tab's user submitted the job or is an admin."""

@@ -122,7 +122,8 @@ class Session:
             client.gui, client.scene, self.layers_active_first, self.context.data_root, self.context.store,
             self.context.memo, lambda title, message: client.add_notification(title, message, auto_close_seconds=8.0),
             client.send_file_download, self.lock, self.load, self.activate, self.resample,
-            None if self.context.jobs is None else PanelJobs(self.context.jobs, self.user), tab=self, user=self.user)
+            None if self.context.jobs is None else PanelJobs(self.context.jobs, self.user, self.context.registry),
+            tab=self, user=self.user)
 
     # -- the model, read (Tab) -------------------------------------------------------------------
     def layers_active_first(self) -> list[TrajectoryLayer]:
