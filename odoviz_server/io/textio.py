@@ -277,6 +277,8 @@ def require_complete_last_line(path: Path, data: bytes, *, delimiter: str | None
     if len(counts) == 1 and len(fields) < counts.pop():
         raise ParseError(path, f"the last line has {len(fields)} fields where the lines above have {len(above[-1])}, "
                          "and the file ends without a newline: it looks cut short (truncated)", line=number)
+    if not fields:  # nothing left to judge on the last line
+        return
     col = len(fields) - 1
     column = [f[col] for f in above if len(f) > col]
     shapes = {_number_shape(value) for value in column}
