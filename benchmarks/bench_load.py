@@ -35,7 +35,7 @@ from locust import HttpUser, constant, task
 from locust.env import Environment
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_websockets import PASSWORD, add_users, start_server  # noqa: E402
+from bench_websockets import PASSWORD, add_users, start_server, stop_server  # noqa: E402
 from timing import machine  # noqa: E402
 
 RUNS = ("oxford_robotcar/2014-11-14-12-05-31/gps/ins.csv", "oxford_robotcar/2014-12-09-16-02-47/gps/ins.csv",
@@ -177,8 +177,7 @@ def main() -> None:
                   f"p99 {statistics.median(r['p99_ms'] for r in results):.0f} ms, "
                   f"failures {sum(r['failures'] for r in results)} of {sum(r['requests'] for r in results)}")
         finally:
-            proc.terminate()
-            proc.wait(30)
+            stop_server(proc)
 
 
 if __name__ == "__main__":

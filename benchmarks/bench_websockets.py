@@ -64,6 +64,16 @@ def start_server(demo: Path, state: Path, auth: bool) -> tuple[subprocess.Popen[
     raise SystemExit("odoviz serve did not start within 120 s")
 
 
+def stop_server(proc: subprocess.Popen[bytes]) -> None:
+    """SIGTERM, then SIGKILL if it has not exited within 30 s (a graceful stop can wait on clients)."""
+    proc.terminate()
+    try:
+        proc.wait(30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)
+
+
 def add_users(state: Path, count: int) -> None:
     from odoviz_server.auth import UserStore, users_path
 
@@ -159,8 +169,7 @@ def main() -> None:
                     cookie = "; ".join(f"{k}={v}" for k, v in r.cookies.items())
                 results = asyncio.run(storm(base, opts.sockets, cookie, opts.timeout))
             finally:
-                proc.terminate()
-                proc.wait(30)
+                stop_server(proc)
             ok = [r for r in results if not isinstance(r, str)]
             errors = sorted({r for r in results if isinstance(r, str)})
             connects, firsts = [c for c, _ in ok], [f for _, f in ok]

@@ -28,7 +28,7 @@ from odoviz_server.io.textio import data_lines, line_of_row, require_increasing
 from odoviz_server.model.geo import lla_to_enu
 from odoviz_server.model.interpolate import Bracket, bracket, heading_at, lerp
 from odoviz_server.model.parser_base import Offsets, Parser, Progress, SamplingDefaults
-from odoviz_server.model.rotations import euler_zyx_to_wxyz, slerp
+from odoviz_server.model.rotations import euler_zyx_to_wxyz, euler_zyx_to_wxyz_rows, slerp_rows
 from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 
 DATASET = "Oxford RobotCar"
@@ -180,9 +180,45 @@ def timestamps_file(run: Path, camera: str) -> Path:
 
 
 def read_timestamps_file(path: Path, files: ConfinedFiles = UNCONFINED) -> np.ndarray:
-    """(M,) int64 µs timestamps of a ``<µs> <chunk>`` file, checked to increase."""
-    return read_table(path, (), int_cols=(0, 1), float_cols=(), delimiter=None,
-                      names=("timestamp", "chunk"), files=files).columns[0]
+    """(M,) int64 µs timestamps of a ``<µs> <chunk>`` file, checked to increase.
+
+    A file of plain ``<digits> <digits>\n`` lines with timestamps of one width (RobotCar's:
+    16 digits) is read by :func:`_fixed_width_stamps`; any other goes through ``read_table``,
+    which accepts any whitespace and names the line and field of what is wrong.
+    """
+    data = files.read_text_bytes(path)
+    stamps = _fixed_width_stamps(data)
+    if stamps is None:
+        return read_table(path, (), int_cols=(0, 1), float_cols=(), delimiter=None,
+                          names=("timestamp", "chunk"), files=files).columns[0]
+    require_increasing(path, data, stamps, "timestamp", skip_lines=0)
+    return stamps
+
+
+def _fixed_width_stamps(data: bytes) -> np.ndarray | None:
+    """(M,) int64 first fields of ``data`` when every line is ``<d…d> <d…d>\n`` (one space, ASCII
+    digits only, the last line ended too, both fields of 1 to 18 digits so that int64 holds them)
+    and the first fields all have one width; else None. The same values numpy's tokenizer reads,
+    from a few whole-buffer passes instead of per-field parsing (about 10× less CPU)."""
+    b = np.frombuffer(data, np.uint8)
+    if not len(b) or b[-1] != 10:
+        return None
+    newlines = np.flatnonzero(b == 10)
+    spaces = np.flatnonzero(b == 32)
+    digits = len(b) - len(newlines) - len(spaces)
+    if len(spaces) != len(newlines) or np.count_nonzero((b - np.uint8(48)) < 10) != digits:
+        return None
+    starts = np.empty_like(newlines)
+    starts[0], starts[1:] = 0, newlines[:-1] + 1
+    first, second = spaces - starts, newlines - spaces - 1
+    # One space per line, in it, with 1-18 digits either side (spaces and newlines interleave).
+    if not ((first >= 1) & (first <= 18) & (second >= 1) & (second <= 18)).all():
+        return None
+    width = int(first[0])
+    if (first != width).any():
+        return None
+    codes = b[starts[:, None] + np.arange(width)] - np.uint8(48)
+    return codes.astype(np.int64) @ 10 ** np.arange(width - 1, -1, -1, dtype=np.int64)
 
 
 def list_image_folder(folder: Path, files: ConfinedFiles = UNCONFINED) -> np.ndarray:
@@ -287,11 +323,12 @@ def poses_at_times(rec: Records, times_us: np.ndarray) -> Poses:
 
 def _slerp_rpy(rpy: tuple[np.ndarray, np.ndarray, np.ndarray], b: Bracket) -> np.ndarray:
     """Slerp of the (R,) roll/pitch/yaw orientations at the bracketed times; converts only the two
-    records around each query to quaternions (cheaper than all R of them)."""
-    hi = np.minimum(b.lower + 1, len(rpy[0]) - 1)
-    q0 = euler_zyx_to_wxyz(*(c[b.lower] for c in rpy))
-    q1 = euler_zyx_to_wxyz(*(c[hi] for c in rpy))
-    return slerp(q0, q1, b.fraction)
+    records around each query to quaternions (cheaper than all R of them), both in one call on
+    (4, 2Q) rows, and returns (Q, 4)."""
+    q = len(b.lower)
+    rows = np.concatenate([b.lower, np.minimum(b.lower + 1, len(rpy[0]) - 1)])
+    ends = euler_zyx_to_wxyz_rows(*(np.take(c, rows) for c in rpy))
+    return np.ascontiguousarray(slerp_rows(ends[:, :q], ends[:, q:], b.fraction).T)
 
 
 def resolve_origin(conf_origin: Sequence[float] | None, rec: Records) -> tuple[float, float, float]:

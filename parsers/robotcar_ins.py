@@ -21,7 +21,7 @@ import pyproj
 
 from odoviz_server.io.confined import ConfinedFiles
 from odoviz_server.io.textio import decimal_names, fast_numeric_columns
-from odoviz_server.model.geo import lla_to_enu, lla_to_utm, utm_epsg
+from odoviz_server.model.geo import lla_to_enu, utm_epsg
 from odoviz_server.model.interpolate import bracket, lerp
 from odoviz_server.model.parser_base import Progress, no_progress
 from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
@@ -68,17 +68,24 @@ class RobotCarInsParser(RobotCarParser):
         # yaw is the heading in radians, 0 = north, clockwise seen from above (NED).
         rec = Records(timestamps_us=c[0], lla=(c[2], c[3], c[4]), headings_deg=np.mod(np.degrees(c[14]), 360.0),
                       rpy_rad=(c[12], c[13], c[14]))
-        trajectory = _build_trajectory(self, path, conf, rec, progress)
+        ned = (c[5], c[6], c[7])
+        # Positions from latitude/longitude (pyproj over every pose) only where the UTM columns
+        # will not replace them; otherwise a placeholder that utm_positions overwrites.
+        _, miss = _utm_check((c[2][0], c[3][0]), ned)
+        trajectory = _build_trajectory(self, path, conf, rec, progress, from_lla=not miss <= UTM_AGREEMENT_M)
         # The INS roll/pitch/yaw are body-to-NED (true north), beside ENU/UTM positions: say so for exports.
         trajectory = trajectory.replace(meta=dataclasses.replace(trajectory.meta, orientation_frame="ned"))
-        return utm_positions(trajectory, c[0], (c[2][0], c[3][0]), (c[5], c[6], c[7]), conf["origin_lla"])
+        return utm_positions(trajectory, c[0], (c[2][0], c[3][0]), ned, conf["origin_lla"])
 
 
 def _build_trajectory(parser: RobotCarParser, path: Path, conf: Mapping[str, Any], rec: Records,
-                      progress: Progress) -> Trajectory:
+                      progress: Progress, from_lla: bool = True) -> Trajectory:
     """``_robotcar.build_trajectory(parser, path, conf, rec, "INS", NED_BODY, progress)``, the same
     trajectory, with the image names built by ``textio.decimal_names`` (several times faster than
-    ``image_names`` for RobotCar's 16-digit µs; that is the fallback for other stamps)."""
+    ``image_names`` for RobotCar's 16-digit µs; that is the fallback for other stamps).
+
+    ``from_lla=False``: positions are zeros, for a caller that replaces them (:func:`utm_positions`),
+    which saves the ENU projection of every pose."""
     poses, source, notes = select_poses(path, rec, conf, "INS", progress, parser.files)
     origin = resolve_origin(conf["origin_lla"], rec)
     images = _image_names(poses.timestamps_us, conf["camera"]) if source == "image timestamps" else {}
@@ -91,7 +98,8 @@ def _build_trajectory(parser: RobotCarParser, path: Path, conf: Mapping[str, Any
     return Trajectory(
         timestamps_s=read_only(poses.timestamps_us / 1e6),
         timestamps_us=read_only(np.ascontiguousarray(poses.timestamps_us)),
-        positions_xyz_m=read_only(lla_to_enu(poses.lla, origin)), gps_lla=read_only(poses.lla),
+        positions_xyz_m=read_only(lla_to_enu(poses.lla, origin) if from_lla else np.zeros((len(poses.valid), 3))),
+        gps_lla=read_only(poses.lla),
         headings_deg=read_only(poses.headings_deg), orientations_wxyz=None if q is None else read_only(q),
         valid=read_only(poses.valid), indices=read_only(poses.indices), images=images, meta=meta)
 
@@ -140,9 +148,7 @@ def utm_positions(t: Trajectory, record_us: np.ndarray, first_lat_lon: tuple[flo
         latitude/longitude (zeros, another zone).
     """
     northing, easting, down = ned
-    epsg = utm_epsg(*first_lat_lon)
-    e_check, n_check, _ = lla_to_utm(np.array([first_lat_lon[0]]), np.array([first_lat_lon[1]]), epsg)
-    miss = math.hypot(float(e_check[0]) - float(easting[0]), float(n_check[0]) - float(northing[0]))
+    epsg, miss = _utm_check(first_lat_lon, ned)
     if not miss <= UTM_AGREEMENT_M:
         note = (f"positions from latitude/longitude: the first record's northing/easting lie {miss:.3g} m "
                 f"from its latitude/longitude in UTM (EPSG:{epsg})")
@@ -153,8 +159,8 @@ def utm_positions(t: Trajectory, record_us: np.ndarray, first_lat_lon: tuple[flo
         origin = (float(lat0), float(lon0), up0)
     else:
         lat, lon, up0 = (float(v) for v in origin_lla)
-        e, n, _ = lla_to_utm(np.array([lat]), np.array([lon]), epsg)
-        e0, n0, origin = float(e[0]), float(n[0]), (lat, lon, up0)
+        e, n = _lonlat_to_utm(epsg).transform(lon, lat)
+        e0, n0, origin = float(e), float(n), (lat, lon, up0)
     if t.meta.pose_source.endswith("records"):
         rows = t.indices
         east, north, up = easting[rows], northing[rows], -down[rows]
@@ -162,7 +168,10 @@ def utm_positions(t: Trajectory, record_us: np.ndarray, first_lat_lon: tuple[flo
         query_us = t.timestamps_us if t.timestamps_us is not None else np.round(t.timestamps_s * 1e6).astype(np.int64)
         b = bracket(record_us, query_us)
         east, north, up = lerp(easting, b), lerp(northing, b), -lerp(down, b)
-    positions = np.column_stack([east - e0, north - n0, up - up0])
+    positions = np.empty((len(east), 3))
+    for axis, (values, zero) in enumerate(((east, e0), (north, n0), (up, up0))):
+        np.subtract(values, zero, out=positions[:, axis])
+    positions.flags.writeable = False  # fresh: Trajectory need not copy it
     frame = t.meta.frame.replace(
         "positions: ENU metres (x east, y north, z up) about origin_lla",
         f"positions: UTM metres (EPSG:{epsg}: x grid east, y grid north, z up) about origin_lla, from the "
@@ -171,9 +180,24 @@ def utm_positions(t: Trajectory, record_us: np.ndarray, first_lat_lon: tuple[flo
     return t.replace(positions_xyz_m=positions, meta=dataclasses.replace(t.meta, origin_lla=origin, frame=frame))
 
 
+def _utm_check(first_lat_lon: tuple[float, float], ned: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[int, float]:
+    """(EPSG code of the first record's UTM zone, distance in metres between its northing/easting
+    columns and its latitude/longitude projected to that zone)."""
+    northing, easting, _ = ned
+    epsg = utm_epsg(float(first_lat_lon[0]), float(first_lat_lon[1]))
+    e_check, n_check = _lonlat_to_utm(epsg).transform(float(first_lat_lon[1]), float(first_lat_lon[0]))
+    return epsg, math.hypot(float(e_check) - float(easting[0]), float(n_check) - float(northing[0]))
+
+
 @lru_cache(maxsize=8)
 def _utm_to_lonlat(epsg: int) -> pyproj.Transformer:
     return pyproj.Transformer.from_crs(epsg, 4326, always_xy=True)
+
+
+@lru_cache(maxsize=8)
+def _lonlat_to_utm(epsg: int) -> pyproj.Transformer:
+    """``geo.lla_to_utm``'s transformer, made once per zone (making one costs milliseconds)."""
+    return pyproj.Transformer.from_crs(4326, epsg, always_xy=True)
 
 
 def _convergence_deg(lat: float, lon: float, epsg: int) -> float:

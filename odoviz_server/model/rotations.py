@@ -7,15 +7,27 @@ import numpy as np
 
 def euler_zyx_to_wxyz(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """(N,) roll, pitch, yaw in radians to (N, 4) quaternions of R = Rz(yaw)·Ry(pitch)·Rx(roll)."""
-    cr, sr = np.cos(np.asarray(roll) / 2), np.sin(np.asarray(roll) / 2)
-    cp, sp = np.cos(np.asarray(pitch) / 2), np.sin(np.asarray(pitch) / 2)
-    cy, sy = np.cos(np.asarray(yaw) / 2), np.sin(np.asarray(yaw) / 2)
-    return np.stack([
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ], axis=-1)
+    return np.ascontiguousarray(np.moveaxis(euler_zyx_to_wxyz_rows(roll, pitch, yaw), 0, -1))
+
+
+def euler_zyx_to_wxyz_rows(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """:func:`euler_zyx_to_wxyz` as (4, N) float64 rows w, x, y, z (any common shape of the angles).
+
+    Rows rather than (N, 4) so that every step below is a contiguous 1-D loop: one ``cos`` and one
+    ``sin`` over all 3·N half angles, the four products shared by the components computed once.
+    """
+    half = np.empty((3, *np.broadcast_shapes(np.shape(roll), np.shape(pitch), np.shape(yaw))), np.float64)
+    for row, angle in zip(half, (roll, pitch, yaw), strict=True):
+        np.multiply(angle, 0.5, out=row)
+    (cr, cp, cy), (sr, sp, sy) = np.cos(half), np.sin(half)
+    cpcy, spsy, spcy, cpsy = cp * cy, sp * sy, sp * cy, cp * sy
+    q = np.empty((4, *cr.shape), np.float64)
+    w, x, y, z = q
+    np.add(np.multiply(cr, cpcy, out=w), sr * spsy, out=w)
+    np.subtract(np.multiply(sr, cpcy, out=x), cr * spsy, out=x)
+    np.add(np.multiply(cr, spcy, out=y), sr * cpsy, out=y)
+    np.subtract(np.multiply(cr, cpsy, out=z), sr * spcy, out=z)
+    return q
 
 
 def euler_zyx_to_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -83,20 +95,36 @@ def slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
     Takes the short arc (q and -q are the same rotation); falls back to normalised lerp when the
     two are nearly equal, where slerp's division by sin(θ) is ill-conditioned.
     """
-    q0 = np.asarray(q0, np.float64)
-    q1 = np.asarray(q1, np.float64).copy()
-    t = np.asarray(t, np.float64)[:, None]
-    dot = np.sum(q0 * q1, axis=1)
-    q1[dot < 0] *= -1
-    dot = np.abs(dot)[:, None]
+    rows0 = np.asarray(q0, np.float64).T
+    rows1 = np.asarray(q1, np.float64).T
+    return np.ascontiguousarray(slerp_rows(rows0, rows1, t).T)
+
+
+def slerp_rows(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """:func:`slerp` on (4, N) rows w, x, y, z (either layout in memory); returns (4, N) rows.
+
+    Works on (N,) rows throughout (no (N, 1) broadcasts, no (N, 4) temporaries per step).
+    """
+    t = np.asarray(t, np.float64)
+    dot = q0[0] * q1[0]
+    for k in (1, 2, 3):
+        dot += q0[k] * q1[k]
+    sign = np.where(dot < 0, -1.0, 1.0)  # the short arc: q1 -> -q1 where the dot is negative
+    dot = np.abs(dot)
     theta = np.arccos(np.clip(dot, -1.0, 1.0))
     sin_t = np.sin(theta)
     near = sin_t < 1e-8
     safe = np.where(near, 1.0, sin_t)
     w0 = np.where(near, 1 - t, np.sin((1 - t) * theta) / safe)
-    w1 = np.where(near, t, np.sin(t * theta) / safe)
-    q = w0 * q0 + w1 * q1
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
+    w1 = np.where(near, t, np.sin(t * theta) / safe) * sign
+    q = np.empty((4, len(t)), np.float64)
+    for k in range(4):
+        np.add(np.multiply(w0, q0[k], out=q[k]), w1 * q1[k], out=q[k])
+    norm = q[0] * q[0]
+    for k in (1, 2, 3):
+        norm += q[k] * q[k]
+    q /= np.sqrt(norm)
+    return q
 
 
 def yaw_deg_from_wxyz(q: np.ndarray) -> np.ndarray:
