@@ -3,7 +3,9 @@
 Stages, each timed as a median of ``--runs`` (default 7) after one untimed call:
     * parse: ``robotcar_ins`` (``poses_at: images``) of ``gps/ins.csv`` + ``stereo.timestamps``, no cache;
     * reopen: ``TrajectoryStore.open`` of the same file from its disk cache entry, each time with a
-      fresh store (as after a restart: nothing from memory); three cameras of image names;
+      fresh store (nothing from the store's memory); three cameras of image names; once as a
+      server reopens (the process has verified the entry's checksum and allowed its companions
+      before) and once with that forgotten, as the first reopen after a restart;
     * sample: ``curation.sample`` (12 m / 15 deg) of the reopened trajectory, as the slider, API, CLI
       and jobs call it (repeated calls on one loaded trajectory); the first call on a fresh
       trajectory is shown apart;
@@ -43,6 +45,7 @@ from timing import machine, repeat  # noqa: E402
 from odoviz_server.curation import pipelines as curation  # noqa: E402
 from odoviz_server.curation.exports import Traversal  # noqa: E402
 from odoviz_server.curation.matching import MatchParams  # noqa: E402
+from odoviz_server.model import cache_entry, trajectory_store  # noqa: E402
 from odoviz_server.model.limits import InputLimits  # noqa: E402
 from odoviz_server.model.trajectory import Trajectory  # noqa: E402
 from odoviz_server.model.trajectory_store import TrajectoryStore  # noqa: E402
@@ -150,6 +153,11 @@ def run_size(registry: Registry, ins: Path, cache: Path, runs: int, stages: set[
     print(f"  {len(first.trajectory):,} image poses, cameras {', '.join(first.trajectory.cameras)}; "
           f"cache entry {entry.stat().st_size / 1e6:.1f} MB")
     loaded = timed("reopen from the disk cache (fresh store)", p.reopen, runs)
+    def first_reopen() -> Any:
+        forget()
+        return p.reopen()
+
+    timed("reopen, as the first in a process (nothing remembered)", first_reopen, runs)
     if "reopen" in stages:
         out.update(poses_of("reopen", loaded.trajectory))
     trav = Traversal.of(loaded)
@@ -165,6 +173,13 @@ def run_size(registry: Registry, ins: Path, cache: Path, runs: int, stages: set[
     if "match" in stages:
         out.update({f"match_{k}": np.asarray(getattr(matches, k)) for k in ("queries", "matches", "delta_m", "loss")})
     return out
+
+
+def forget() -> None:
+    """Drop what a process remembers between reopens (checksums verified per entry stamp, companions
+    allowed per lstat identity), so the next reopen costs what the first after a restart does."""
+    cache_entry._VERIFIED.clear()
+    trajectory_store._ALLOWED.clear()
 
 
 def poses_of(prefix: str, t: Trajectory) -> dict[str, np.ndarray]:

@@ -217,7 +217,8 @@ def _fixed_width_stamps(data: bytes) -> np.ndarray | None:
     width = int(first[0])
     if (first != width).any():
         return None
-    codes = b[starts[:, None] + np.arange(width)] - np.uint8(48)
+    # Rows of a sliding-window view: each gathered row is one copy of `width` contiguous bytes.
+    codes = np.lib.stride_tricks.sliding_window_view(b, width)[starts] - np.uint8(48)
     return codes.astype(np.int64) @ 10 ** np.arange(width - 1, -1, -1, dtype=np.int64)
 
 
@@ -302,6 +303,9 @@ class Poses:
     orientations_wxyz: np.ndarray | None
     valid: np.ndarray
     indices: np.ndarray
+    #: Where the poses lie among the records (poses at times only), for callers that interpolate
+    #: more record columns at the same times.
+    bracket: Bracket | None = None
 
 
 def poses_at_records(rec: Records) -> Poses:
@@ -318,7 +322,7 @@ def poses_at_times(rec: Records, times_us: np.ndarray) -> Poses:
     b = bracket(rec.timestamps_us, times_us)
     q = None if rec.rpy_rad is None else _slerp_rpy(rec.rpy_rad, b)
     lla = np.column_stack([lerp(c, b) for c in rec.lla])
-    return Poses(times_us, lla, heading_at(rec.headings_deg, b), q, b.in_span.copy(), np.arange(len(times_us)))
+    return Poses(times_us, lla, heading_at(rec.headings_deg, b), q, b.in_span.copy(), np.arange(len(times_us)), b)
 
 
 def _slerp_rpy(rpy: tuple[np.ndarray, np.ndarray, np.ndarray], b: Bracket) -> np.ndarray:

@@ -22,7 +22,7 @@ import pyproj
 from odoviz_server.io.confined import ConfinedFiles
 from odoviz_server.io.textio import decimal_names, fast_numeric_columns
 from odoviz_server.model.geo import lla_to_enu, utm_epsg
-from odoviz_server.model.interpolate import bracket, lerp
+from odoviz_server.model.interpolate import Bracket, bracket, lerp
 from odoviz_server.model.parser_base import Progress, no_progress
 from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 from odoviz_server.parsers._robotcar import (
@@ -72,20 +72,21 @@ class RobotCarInsParser(RobotCarParser):
         # Positions from latitude/longitude (pyproj over every pose) only where the UTM columns
         # will not replace them; otherwise a placeholder that utm_positions overwrites.
         _, miss = _utm_check((c[2][0], c[3][0]), ned)
-        trajectory = _build_trajectory(self, path, conf, rec, progress, from_lla=not miss <= UTM_AGREEMENT_M)
+        trajectory, b = _build_trajectory(self, path, conf, rec, progress, from_lla=not miss <= UTM_AGREEMENT_M)
         # The INS roll/pitch/yaw are body-to-NED (true north), beside ENU/UTM positions: say so for exports.
         trajectory = trajectory.replace(meta=dataclasses.replace(trajectory.meta, orientation_frame="ned"))
-        return utm_positions(trajectory, c[0], (c[2][0], c[3][0]), ned, conf["origin_lla"])
+        return utm_positions(trajectory, c[0], (c[2][0], c[3][0]), ned, conf["origin_lla"], b)
 
 
 def _build_trajectory(parser: RobotCarParser, path: Path, conf: Mapping[str, Any], rec: Records,
-                      progress: Progress, from_lla: bool = True) -> Trajectory:
+                      progress: Progress, from_lla: bool = True) -> tuple[Trajectory, Bracket | None]:
     """``_robotcar.build_trajectory(parser, path, conf, rec, "INS", NED_BODY, progress)``, the same
     trajectory, with the image names built by ``textio.decimal_names`` (several times faster than
     ``image_names`` for RobotCar's 16-digit µs; that is the fallback for other stamps).
 
     ``from_lla=False``: positions are zeros, for a caller that replaces them (:func:`utm_positions`),
-    which saves the ENU projection of every pose."""
+    which saves the ENU projection of every pose. Returns the trajectory and where its poses lie
+    among the records (None for poses at the records), for :func:`utm_positions`."""
     poses, source, notes = select_poses(path, rec, conf, "INS", progress, parser.files)
     origin = resolve_origin(conf["origin_lla"], rec)
     images = _image_names(poses.timestamps_us, conf["camera"]) if source == "image timestamps" else {}
@@ -95,13 +96,14 @@ def _build_trajectory(parser: RobotCarParser, path: Path, conf: Mapping[str, Any
         frame=f"positions: ENU metres (x east, y north, z up) about origin_lla; {NED_BODY}")
     progress(1.0, f"{len(poses.valid)} poses")
     q = poses.orientations_wxyz
-    return Trajectory(
+    trajectory = Trajectory(
         timestamps_s=read_only(poses.timestamps_us / 1e6),
         timestamps_us=read_only(np.ascontiguousarray(poses.timestamps_us)),
         positions_xyz_m=read_only(lla_to_enu(poses.lla, origin) if from_lla else np.zeros((len(poses.valid), 3))),
         gps_lla=read_only(poses.lla),
         headings_deg=read_only(poses.headings_deg), orientations_wxyz=None if q is None else read_only(q),
         valid=read_only(poses.valid), indices=read_only(poses.indices), images=images, meta=meta)
+    return trajectory, poses.bracket
 
 
 def _image_names(timestamps_us: np.ndarray, camera: str) -> dict[str, np.ndarray]:
@@ -127,7 +129,8 @@ def read_ins_columns(path: Path, files: ConfinedFiles) -> dict[int, np.ndarray]:
 
 
 def utm_positions(t: Trajectory, record_us: np.ndarray, first_lat_lon: tuple[float, float],
-                  ned: tuple[np.ndarray, np.ndarray, np.ndarray], origin_lla: list[float] | None) -> Trajectory:
+                  ned: tuple[np.ndarray, np.ndarray, np.ndarray], origin_lla: list[float] | None,
+                  at: Bracket | None = None) -> Trajectory:
     """``t`` (as :func:`build_trajectory` made it from latitude/longitude) with positions from the
     records' UTM columns. Shared by the INS and GPS parsers.
 
@@ -138,6 +141,8 @@ def utm_positions(t: Trajectory, record_us: np.ndarray, first_lat_lon: tuple[flo
         first_lat_lon: latitude, longitude (degrees) of the first record: its UTM zone is used.
         ned: (R,) northing, easting and down columns, metres.
         origin_lla: conf ``origin_lla``, or None for the first record.
+        at: ``bracket(record_us, t.timestamps_us)`` when the caller has it already (it is not
+            computed again).
     Returns:
         ``t`` with ``positions_xyz_m`` = (easting − E0, northing − N0, −down − up0): x grid east,
         y grid north, z up. The origin (E0, N0, up0) is conf ``origin_lla`` projected to the zone,
@@ -166,7 +171,7 @@ def utm_positions(t: Trajectory, record_us: np.ndarray, first_lat_lon: tuple[flo
         east, north, up = easting[rows], northing[rows], -down[rows]
     else:
         query_us = t.timestamps_us if t.timestamps_us is not None else np.round(t.timestamps_s * 1e6).astype(np.int64)
-        b = bracket(record_us, query_us)
+        b = bracket(record_us, query_us) if at is None else at
         east, north, up = lerp(easting, b), lerp(northing, b), -lerp(down, b)
     positions = np.empty((len(east), 3))
     for axis, (values, zero) in enumerate(((east, e0), (north, n0), (up, up0))):

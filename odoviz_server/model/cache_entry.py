@@ -100,6 +100,12 @@ def _to_arrays(t: Trajectory) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
 
 
 # -- read ------------------------------------------------------------------------------------------
+#: Entry path -> ((st_dev, st_ino, size, mtime_ns, ctime_ns), checksum) of the entries whose
+#: checksum this process has verified; bounded (cleared when full).
+_VERIFIED: dict[str, tuple[tuple[int, int, int, int, int], int]] = {}
+_VERIFIED_MAX = 4096
+
+
 def read_entry(source: Path, key: str) -> tuple[Trajectory, dict[str, Any]]:
     """The trajectory and summary stored in ``source``, its arrays read-only views into a memory
     map of the file; raises on anything unexpected (wrong format or key, damage)."""
@@ -107,6 +113,9 @@ def read_entry(source: Path, key: str) -> tuple[Trajectory, dict[str, Any]]:
         mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)  # ValueError for an empty file
         with zipfile.ZipFile(f) as archive:
             infos = archive.infolist()
+        st = os.fstat(f.fileno())
+    # The file's identity and stamp (ctime too: any write changes it, and no call sets it back).
+    stamp = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
     members = {info.filename: _member_span(mapped, info) for info in infos}
     meta_span = members.pop(f"{META_ENTRY}.npy", None)
     if meta_span is None:
@@ -119,8 +128,15 @@ def read_entry(source: Path, key: str) -> tuple[Trajectory, dict[str, Any]]:
         raise OdovizError(f"cache entry {source.name} has format {meta.get('format')} for key {meta.get('key')}")
     checked = meta["checked_bytes"]
     meta_header = next(i.header_offset for i in infos if i.filename == f"{META_ENTRY}.npy")
-    if checked != meta_header or checksum(np.frombuffer(mapped, np.uint8, count=checked)) != meta["checksum"]:
+    if checked != meta_header:
         raise OdovizError("cache entry: checksum mismatch")
+    if _VERIFIED.get(str(source)) != (stamp, meta["checksum"]):
+        # Summed once per file stamp in this process: a file rewritten or damaged since has another.
+        if checksum(np.frombuffer(mapped, np.uint8, count=checked)) != meta["checksum"]:
+            raise OdovizError("cache entry: checksum mismatch")
+        if len(_VERIFIED) >= _VERIFIED_MAX:
+            _VERIFIED.clear()
+        _VERIFIED[str(source)] = (stamp, meta["checksum"])
     expected = meta["arrays"]
     if set(members) != {f"{name}.npy" for name in expected}:
         raise OdovizError("cache entry members differ from its meta")

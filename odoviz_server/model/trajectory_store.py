@@ -24,6 +24,7 @@ import io
 import json
 import logging
 import os
+import stat as stat_module
 import struct
 import threading
 import zipfile
@@ -111,7 +112,7 @@ def stamp(path: Path) -> SourceStamp:
         st = os.stat(real)
     except OSError:
         raise NotFoundError(f"{Path(path).name}: no such file") from None
-    if not os.path.isfile(real):
+    if not stat_module.S_ISREG(st.st_mode):  # from the same stat: no second system call
         raise ConfError(f"{Path(path).name}: not a regular file")
     return SourceStamp(real, st.st_size, st.st_mtime_ns)
 
@@ -126,17 +127,78 @@ def companion_stamps(path: Path, parser: type[Parser], conf: dict[str, Any],
     """[path, size, mtime_ns] of each of the parser's companion files or folders of ``path``
     (size and mtime None when absent), so that a sidecar added, changed or removed changes the key.
     A companion ``files`` refuses is stamped ``"refused"`` (never stat'ed through its link): the
-    parser then fails on it, and nothing is cached."""
-    stamps: list[list[Any]] = []
-    for companion in parser.companions(path, conf):
+    parser then fails on it, and nothing is cached. See :func:`_companion_stamp` for what is
+    remembered between calls."""
+    return [_companion_stamp(companion, files) for companion in parser.companions(path, conf)]
+
+
+#: (root, companion path) -> lstat identities of the root, each folder under it down to the
+#: companion, and the companion, when ``files`` last allowed it (see :func:`_companion_stamp`).
+_ALLOWED: dict[tuple[str, str], tuple[tuple[int, ...], ...]] = {}
+_ALLOWED_MAX = 4096
+
+
+def _companion_stamp(companion: Path, files: ConfinedFiles) -> list[Any]:
+    """``[str(companion), size, mtime_ns]`` as ``files.stat`` gives it, or ``[.., None, None]``
+    (missing), ``[.., "refused", None]`` (``files`` refuses it).
+
+    ``files.stat`` resolves every folder of the path (tens of ``lstat`` calls and path objects:
+    about half of a reopen's key). When it has allowed a companion whose path under the root holds
+    no symlink, the store remembers the ``lstat`` identity (device, inode, type, size, mtime, ctime)
+    of the root, of each folder below it and of the companion. While every one of them is
+    unchanged the answer is the same: with no link below the root the path is its own real path,
+    inside the same root. A link planted anywhere on the way, a folder or file moved, replaced or
+    written changes a type, an inode or a ctime, and ``files.stat`` decides again. Missing and
+    refused companions, and paths through links (labs link runs), always go through ``files.stat``.
+    """
+    name = str(companion)
+    memo = (str(files.root), name)
+    chain = _chain(name, files.root)
+    seen = None if chain is None else _identities(chain)
+    if seen is not None and _ALLOWED.get(memo) == seen:
+        return [name, seen[-1][3], seen[-1][4]]
+    try:
+        confined = files.stat(companion)
+    except PathError:
+        _ALLOWED.pop(memo, None)
+        return [name, "refused", None]
+    except (NotFoundError, OSError):
+        _ALLOWED.pop(memo, None)
+        return [name, None, None]
+    # Remembered only when nothing below the root is a link and the stat found the object the
+    # lstat saw (nothing changed in between).
+    if (seen is not None and not any(stat_module.S_ISLNK(i[2]) for i in seen[1:])
+            and (confined.st_dev, confined.st_ino) == seen[-1][:2]):
+        if len(_ALLOWED) >= _ALLOWED_MAX:
+            _ALLOWED.clear()
+        _ALLOWED[memo] = seen
+    return [name, confined.st_size, confined.st_mtime_ns]
+
+
+def _chain(path: str, root: Path | None) -> list[str] | None:
+    """The root, each folder below it and ``path`` (absolute, lexically inside ``root``, no ``..``),
+    or None for a path that is not; ``[path]`` without a root (unconfined)."""
+    if not os.path.isabs(path) or ".." in path.split(os.sep):
+        return None
+    if root is None:
+        return [path]
+    top = str(root).rstrip(os.sep)
+    if not path.startswith(top + os.sep):
+        return None
+    parts = path[len(top) + 1:].split(os.sep)
+    return [top or os.sep, *(os.path.join(top or os.sep, *parts[:k]) for k in range(1, len(parts) + 1))]
+
+
+def _identities(paths: list[str]) -> tuple[tuple[int, ...], ...] | None:
+    """(st_dev, st_ino, st_mode, size, mtime_ns, ctime_ns) of ``os.lstat`` of each path; None if one fails."""
+    out = []
+    for path in paths:
         try:
-            st = files.stat(companion)
-            stamps.append([str(companion), st.st_size, st.st_mtime_ns])
-        except PathError:
-            stamps.append([str(companion), "refused", None])
-        except (NotFoundError, OSError):
-            stamps.append([str(companion), None, None])
-    return stamps
+            st = os.lstat(path)
+        except (OSError, ValueError):
+            return None
+        out.append((st.st_dev, st.st_ino, st.st_mode, st.st_size, st.st_mtime_ns, st.st_ctime_ns))
+    return tuple(out)
 
 
 def bind_parser(parser: type[Parser], files: ConfinedFiles) -> Parser:
