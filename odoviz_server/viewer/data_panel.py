@@ -1,7 +1,7 @@
 """Folder "Data" (a ``ViewerPanel``): browse the data root, load a file, list and remove what is loaded.
 
 Labels are a contract (tests, docs/viewer.md): markdown of the current folder, dropdowns "Folder"
-and "Trajectory" (the files under the folder that a parser recognises, ``model/found.py``, each
+and "Trajectory file" (the files under the folder that a parser recognises, ``model/found.py``, each
 shown with its parser and, once loaded, its pose count), text "Path", dropdown "Parser", button
 "Load", the status markdown (``Drew N poses of … in T s.``, an error, ``Removed …``, then the
 ``Loaded:`` list), dropdown "Loaded" and button "Remove". The panel owns opening a file (path
@@ -49,7 +49,7 @@ class DataPanel:
             self.where = gui.add_markdown(self._where_text())
             self.folder = gui.add_dropdown("Folder", self.listing.folder_options(), initial_value=HERE,
                                            hint="open a sub-folder (.. goes up)")
-            self.file = gui.add_dropdown("Trajectory", self._file_options(),
+            self.file = gui.add_dropdown("Trajectory file", self._file_options(),
                                          hint="a file under this folder that a parser recognises")
             self.path = gui.add_text("Path", initial_value=self._default_path(),
                                      hint="file to load, relative to the data root")

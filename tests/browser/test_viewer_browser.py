@@ -32,7 +32,7 @@ def test_load_through_the_file_browser_draws_red_to_orange(open_viewer: Any) -> 
     for folder in ("oxford_robotcar/", "2014-11-14-12-05-31/", "gps/"):
         choose(page, "Folder", folder)
     page.get_by_text(f"/{RUN}/gps").wait_for()
-    choose(page, "Trajectory", "ins.csv (robotcar_ins)")  # found there: gps.csv is the other
+    choose(page, "Trajectory file", "ins.csv (robotcar_ins)")  # found there: gps.csv is the other
     page.wait_for_function("() => [...document.querySelectorAll('input')].some(i => i.value.endsWith('gps/ins.csv'))")
     page.get_by_role("button", name="Load", exact=True).click()
     page.get_by_text(re.compile(r"^Drew 5596 poses")).wait_for()
@@ -94,4 +94,6 @@ def test_two_tabs_keep_their_state_apart(open_viewer: Any) -> None:
     assert red_orange(scene_pixels(second)).sum() == 0
     # and the second tab's own load does not reach the first tab's panel
     load(second, "kitti/poses/00.txt")
-    assert not first.get_by_text(re.compile("kitti/poses/00.txt")).count()
+    # (the first tab's Trajectory file dropdown may offer the file: found, not loaded)
+    assert not first.get_by_text(re.compile(r"Drew \d+ poses of kitti/poses/00\.txt")).count()
+    assert first.get_by_text(re.compile(r"Drew \d+ poses of .*ins\.csv")).count()
