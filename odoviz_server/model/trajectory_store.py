@@ -20,15 +20,11 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 import json
 import logging
 import os
 import stat as stat_module
-import struct
 import threading
-import zipfile
-import zlib
 from collections import OrderedDict
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -40,7 +36,7 @@ import numpy as np
 
 from odoviz_server.errors import ConfError, NotFoundError, OdovizError, PathError
 from odoviz_server.io.confined import UNCONFINED, ConfinedFiles
-from odoviz_server.model.cache_entry import read_entry, write_entry
+from odoviz_server.model.cache_entry import read_entry, read_npz, write_entry
 from odoviz_server.model.limits import InputLimits, trajectory_nbytes
 from odoviz_server.model.parser_base import Parser, Progress, no_progress
 from odoviz_server.model.summary import summarize
@@ -64,7 +60,6 @@ class ParserLookup(Protocol):
 
     def detect(self, path: Path) -> type[Parser]: ...
 
-_NPY_HEADER_MAX = 1 << 16  # numpy keeps .npy headers far below this
 
 
 @dataclass(frozen=True, eq=False)
@@ -429,48 +424,9 @@ def _plain(value: Any) -> Any:
 
 # -- disk format ---------------------------------------------------------------------------------
 
-# The entry format (write_entry / read_entry: aligned, memory-mapped, checksummed) is in
-# odoviz_server/model/cache_entry.py. read_npz reads any uncompressed .npz held in memory.
-
-def read_npz(blob: bytes) -> dict[str, np.ndarray]:
-    """The arrays of an uncompressed ``.npz`` held in ``blob``, as read-only views into it (no copies).
-
-    ``np.load`` copies every member through zipfile in small chunks, checking a CRC on the way; this
-    reads the same format (never object arrays: the equivalent of ``allow_pickle=False``) about 3x
-    faster. Truncation and garbage fail: the zip directory, the ``.npy`` headers and the array
-    sizes must all fit the blob, and each member's CRC-32 must match (one pass of zlib over the
-    bytes, so a flipped bit on disk is rebuilt rather than served).
-    """
-    arrays: dict[str, np.ndarray] = {}
-    with zipfile.ZipFile(io.BytesIO(blob)) as archive:
-        for info in archive.infolist():
-            if info.compress_type != zipfile.ZIP_STORED or not info.filename.endswith(".npy"):
-                raise OdovizError(f"unexpected member {info.filename!r} in cache entry")
-            if blob[info.header_offset:info.header_offset + 4] != b"PK\x03\x04":
-                raise OdovizError(f"member {info.filename!r}: bad local header")
-            name_len, extra_len = struct.unpack_from("<HH", blob, info.header_offset + 26)
-            start = info.header_offset + 30 + name_len + extra_len
-            if zlib.crc32(memoryview(blob)[start:start + info.file_size]) != info.CRC:
-                raise OdovizError(f"member {info.filename!r}: CRC mismatch")
-            arrays[info.filename[:-4]] = _npy_view(blob, start, info.file_size)
-    return arrays
+# The entry format (write_entry / read_entry: aligned, memory-mapped, checksummed) and read_npz
+# (any uncompressed .npz held in memory) are in odoviz_server/model/cache_entry.py.
 
 
-def _npy_view(blob: bytes, start: int, size: int) -> np.ndarray:
-    """The ``.npy`` array stored in ``blob[start:start + size]``, as a read-only view."""
-    head = io.BytesIO(blob[start:start + min(size, _NPY_HEADER_MAX)])
-    version = np.lib.format.read_magic(head)
-    reader = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-    shape, fortran, dtype = reader(head)
-    if dtype.hasobject:
-        raise OdovizError("object arrays are not allowed in cache entries")
-    count = int(np.prod(shape, dtype=np.int64))
-    offset = start + head.tell()
-    if offset + count * dtype.itemsize > start + size:
-        raise OdovizError("array data runs past the end of its member")
-    flat = np.frombuffer(blob, dtype=dtype, count=count, offset=offset)
-    return flat.reshape(shape, order="F" if fortran else "C")
-
-
-__all__ = ["LoadedTrajectory", "SourceStamp", "TrajectoryStore", "bind_parser", "cache_key", "read_entry", "stamp",
+__all__ = ["LoadedTrajectory", "SourceStamp", "TrajectoryStore", "bind_parser", "cache_key", "read_entry", "read_npz", "stamp",
            "write_entry"]
