@@ -3,8 +3,10 @@ sample, match and thumbnail requests, driven by locust (headless, as a library, 
 
 The server is a subprocess serving the demo data root (with images) from a fresh state folder. With
 ``--auth on`` (the default when the accounts code is there) the script adds one account per user to
-the state folder and each simulated user logs in once (POST /api/auth/login: a session cookie, as
-a browser would); ``--auth off`` serves without accounts. The users have no think time: each sends
+the state folder, each with a login session made in the store before the server starts, and each
+simulated user sends its own session cookie, as a logged-in browser does (logging 50 users in over
+HTTP from one address would spend that address's login budget); ``--auth off`` serves without
+accounts. The users have no think time: each sends
 its next request when the last one answered (a closed loop), so the figures are the server's
 throughput at 50 concurrent clients and the latency those clients see. Each run waits for every
 user to log in, warms up, resets the counters, then measures ``--duration`` seconds; figures are printed per
@@ -31,12 +33,14 @@ from typing import Any
 import gevent
 import httpcore  # noqa: F401
 import httpx
-from locust import HttpUser, constant, task
+from locust import FastHttpUser, constant, task
 from locust.env import Environment
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_websockets import PASSWORD, add_users, start_server, stop_server  # noqa: E402
+from bench_websockets import add_users, start_server, stop_server  # noqa: E402
 from timing import machine  # noqa: E402
+
+from odoviz_server.api.auth_routes import SESSION_COOKIE  # noqa: E402
 
 RUNS = ("oxford_robotcar/2014-11-14-12-05-31/gps/ins.csv", "oxford_robotcar/2014-12-09-16-02-47/gps/ins.csv",
         "oxford_robotcar/2015-02-03-09-10-05/gps/ins.csv")
@@ -47,59 +51,60 @@ FOLDERS = ("", "oxford_robotcar", "oxford_robotcar/2014-11-14-12-05-31", "kitti/
 SHARED: dict[str, Any] = {}
 
 
-class LabUser(HttpUser):
+class LabUser(FastHttpUser):
     """One person with the viewer open: browses folders, loads runs, reads poses and samples,
     matches two runs, looks at thumbnails. Weights: list 3, load 1, poses 2, sample 2, match 1,
     thumbnail 2."""
 
     wait_time = constant(0)
     names = itertools.count()
+    headers: dict[str, str] = {}  # noqa: RUF012 (each user sets its own in on_start)
 
     def on_start(self) -> None:
         if SHARED["auth"]:
-            name = f"user{next(self.names) % SHARED['users']}"
-            r = self.client.post("/api/auth/login", json={"username": name, "password": PASSWORD}, name="login")
-            r.raise_for_status()
+            sid = SHARED["sessions"][next(self.names) % len(SHARED["sessions"])]
+            # The cookie and, with POSTs, the Origin header a logged-in browser sends.
+            self.headers = {"Cookie": f"{SESSION_COOKIE}={sid}", "Origin": str(self.host)}
         SHARED["started"] += 1
 
     @task(3)
     def list_folder(self) -> None:
-        self.client.get(f"/api/files/{random.choice(FOLDERS)}", name="GET /api/files/{path}")
+        self.client.get(f"/api/files/{random.choice(FOLDERS)}", name="GET /api/files/{path}", headers=self.headers)
 
     @task(1)
     def load(self) -> None:
         self.client.post("/api/trajectories", json={"path": random.choice((*RUNS, KITTI))},
-                         name="POST /api/trajectories")
+                         name="POST /api/trajectories", headers=self.headers)
 
     @task(2)
     def poses(self) -> None:
-        self.client.get(f"/api/trajectories/{random.choice(SHARED['runs'])}/poses", params={"fields": "position"},
-                        name="GET /api/trajectories/{id}/poses")
+        self.client.get(f"/api/trajectories/{random.choice(SHARED['runs'])}/poses?fields=position",
+                        name="GET /api/trajectories/{id}/poses", headers=self.headers)
 
     @task(2)
     def sample(self) -> None:
-        self.client.get(f"/api/trajectories/{random.choice(SHARED['runs'])}/sample",
-                        params={"every_m": random.randint(1, 30), "every_deg": 15},
-                        name="GET /api/trajectories/{id}/sample")
+        self.client.get(f"/api/trajectories/{random.choice(SHARED['runs'])}/sample"
+                        f"?every_m={random.randint(1, 30)}&every_deg=15",
+                        name="GET /api/trajectories/{id}/sample", headers=self.headers)
 
     @task(1)
     def match(self) -> None:
         reference, target = random.sample(SHARED["runs"], 2)
         self.client.post("/api/curation/match", json={"reference": reference, "targets": [target]},
-                         name="POST /api/curation/match")
+                         name="POST /api/curation/match", headers=self.headers)
 
     @task(2)
     def thumbnail(self) -> None:
         index = random.randrange(SHARED["kitti_poses"])
-        self.client.get(f"/api/trajectories/{SHARED['kitti']}/image/{index}", params={"max_size": 96},
-                        name="GET /api/trajectories/{id}/image/{i}")
+        self.client.get(f"/api/trajectories/{SHARED['kitti']}/image/{index}?max_size=96",
+                        name="GET /api/trajectories/{id}/image/{i}", headers=self.headers)
 
 
 def prepare(base: str, auth: bool) -> None:
     """Load the trajectories once (parsing is not what this measures) and remember their ids."""
     with httpx.Client(base_url=base, timeout=300) as c:
         if auth:
-            c.post("/api/auth/login", json={"username": "user0", "password": PASSWORD}).raise_for_status()
+            c.cookies.set(SESSION_COOKIE, SHARED["sessions"][0])
         runs = [c.post("/api/trajectories", json={"path": p}).json()["id"] for p in RUNS]
         kitti = c.post("/api/trajectories", json={"path": KITTI}).json()
     SHARED.update(runs=runs, kitti=kitti["id"], kitti_poses=kitti["poses"])
@@ -111,7 +116,7 @@ def one_run(base: str, users: int, warmup_s: float, duration_s: float) -> dict[s
     SHARED["started"] = 0
     runner.start(users, spawn_rate=users)
     deadline = time.monotonic() + 300
-    while SHARED["started"] < users and time.monotonic() < deadline:  # logins (argon2) are not measured
+    while SHARED["started"] < users and time.monotonic() < deadline:
         gevent.sleep(0.2)
     gevent.sleep(warmup_s)
     env.stats.reset_all()
@@ -153,15 +158,13 @@ def main() -> None:
         if demo is None:
             from odoviz_server.demo import generate
 
-            demo = generate(Path(tmp) / "demo", images=True)
+            demo = generate(Path(tmp) / "demo", images=True, workers=1)  # no process pool under gevent
         state = Path(tmp) / "state"
-        SHARED.update(auth=auth, users=opts.users)
-        if auth:
-            add_users(state, opts.users)
+        SHARED.update(auth=auth, sessions=add_users(state, opts.users) if auth else [])
         proc, base = start_server(demo, state, auth)
         try:
             prepare(base, auth)
-            print(f"{opts.users} users, no think time, auth {'on (session cookies)' if auth else 'off'}, "
+            print(f"{opts.users} users, no think time, auth {'on (a session cookie per user)' if auth else 'off'}, "
                   f"{opts.runs} runs of {opts.duration:.0f} s after {opts.warmup:.0f} s warm-up")
             results = []
             for run in range(opts.runs):

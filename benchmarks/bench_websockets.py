@@ -32,6 +32,8 @@ import websockets
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from timing import machine  # noqa: E402
 
+from odoviz_server.api.auth_routes import SESSION_COOKIE  # noqa: E402
+
 SUBPROTOCOL = websockets.Subprotocol(f"viser-v{viser.__version__}")
 PASSWORD = "load-test-password"
 
@@ -74,13 +76,22 @@ def stop_server(proc: subprocess.Popen[bytes]) -> None:
         proc.wait(10)
 
 
-def add_users(state: Path, count: int) -> None:
+def add_users(state: Path, count: int) -> list[str]:
+    """Accounts ``user0`` .. ``user{count-1}`` in ``state``'s user store, each with one login session
+    made there (as a login earlier in the day would have); returns the sessions' cookie values.
+
+    Sessions are made in the store rather than through POST /api/auth/login because every login from
+    one address counts against that address's login budget (20 a minute): 50 users on loopback would
+    be throttled, and logins are not what these benchmarks measure."""
     from odoviz_server.auth import UserStore, users_path
 
     store = UserStore(users_path(state))
     try:
+        sessions = []
         for i in range(count):
             store.add(f"user{i}", PASSWORD)
+            sessions.append(store.create_session(f"user{i}"))
+        return sessions
     finally:
         store.close()
 
@@ -158,15 +169,9 @@ def main() -> None:
         medians = []
         for run in range(opts.runs):
             state = Path(tmp) / f"state{run}"
-            if auth:
-                add_users(state, 1)
+            cookie = f"{SESSION_COOKIE}={add_users(state, 1)[0]}" if auth else None
             proc, base = start_server(demo, state, auth)
             try:
-                cookie = None
-                if auth:
-                    r = httpx.post(f"{base}/api/auth/login", json={"username": "user0", "password": PASSWORD})
-                    r.raise_for_status()
-                    cookie = "; ".join(f"{k}={v}" for k, v in r.cookies.items())
                 results = asyncio.run(storm(base, opts.sockets, cookie, opts.timeout))
             finally:
                 stop_server(proc)

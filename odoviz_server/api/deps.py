@@ -3,6 +3,10 @@
 Everything lives on ``app.state`` (set by :func:`odoviz_server.app.create_app`), never in module
 globals, so two apps in one process (tests) never share anything; tests may still swap one out with
 ``app.dependency_overrides[get_settings] = ...``.
+
+They are ``async`` because they only read ``app.state``: FastAPI runs a plain ``def`` dependency in
+its thread pool, a thread hand-off (and GIL contention with the workers) on every request for an
+attribute lookup.
 """
 
 from __future__ import annotations
@@ -19,25 +23,25 @@ from odoviz_server.registry import Registry
 from odoviz_server.settings import Settings
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     """The settings of the app serving ``request``."""
     settings: Settings = request.app.state.settings
     return settings
 
 
-def get_registry(request: Request) -> Registry:
+async def get_registry(request: Request) -> Registry:
     """The plugin registry of the app serving ``request``."""
     registry: Registry = request.app.state.registry
     return registry
 
 
-def get_store(request: Request) -> TrajectoryStore:
+async def get_store(request: Request) -> TrajectoryStore:
     """The trajectory store of the app serving ``request``."""
     store: TrajectoryStore = request.app.state.store
     return store
 
 
-def get_memo(request: Request) -> Memo:
+async def get_memo(request: Request) -> Memo:
     """Values derived from loaded trajectories (sampling prefix sums, dense matches)."""
     memo: Memo = request.app.state.memo
     return memo

@@ -11,7 +11,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from fastapi import APIRouter
+import orjson
+from fastapi import APIRouter, Response
 from fastapi.responses import FileResponse
 
 from odoviz_server.api.deps import SettingsDep
@@ -21,18 +22,31 @@ from odoviz_server.paths import resolve_in_root
 router = APIRouter(tags=["files"])
 
 
-@router.get("/api/files", include_in_schema=False)
-@router.get("/api/files/{path:path}")
-def list_files(settings: SettingsDep, path: str = "") -> list[dict[str, Any]]:
+#: The listing's answer, for the API docs (the route returns the JSON bytes itself).
+LISTING = {200: {"content": {"application/json": {"schema": {"type": "array", "items": {
+    "type": "object", "properties": {"name": {"type": "string"}, "type": {"enum": ["file", "directory"]},
+                                     "size": {"type": ["integer", "null"]}, "mtime": {"type": "string"}}}}}}}}
+
+
+@router.get("/api/files", include_in_schema=False, response_class=Response, responses=LISTING)
+@router.get("/api/files/{path:path}", response_class=Response, responses=LISTING)
+def list_files(settings: SettingsDep, path: str = "") -> Response:
     """A directory's entries ``[{"name", "type": "file"|"directory", "size", "mtime"}]`` sorted by
     name (directories first); for a file, its single entry. ``size`` is bytes (None for directories),
-    ``mtime`` ISO 8601 UTC."""
+    ``mtime`` ISO 8601 UTC.
+
+    Returned as JSON bytes, not a list for FastAPI to serialise: that would take a second trip
+    through the thread pool on every listing, the most frequent request of a browsing user."""
     target = resolve_in_root(settings.data_root, path)
     if not target.is_dir():
-        return [_entry(target.name, os.stat(target))]
+        return _json([_entry(target.name, os.stat(target))])
     base = Path(os.path.realpath(settings.data_root))
     entries = [_entry(e.name, st) for e in _scan(target) if (st := _stat_inside(e, base)) is not None]
-    return sorted(entries, key=lambda e: (e["type"] != "directory", e["name"]))
+    return _json(sorted(entries, key=lambda e: (e["type"] != "directory", e["name"])))
+
+
+def _json(entries: list[dict[str, Any]]) -> Response:
+    return Response(orjson.dumps(entries), media_type="application/json")
 
 
 @router.get("/files/{path:path}", response_class=FileResponse)

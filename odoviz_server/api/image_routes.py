@@ -27,7 +27,7 @@ router = APIRouter(tags=["images"])
 PLACEHOLDER_HEADER = "X-Odoviz-Placeholder"
 
 
-def get_image_cache(request: Request) -> ImageCache:
+async def get_image_cache(request: Request) -> ImageCache:
     """The app's JPEG cache, created on first use (kept on ``app.state``, never a module global)."""
     state = request.app.state
     cache: ImageCache | None = getattr(state, "image_cache", None)

@@ -23,7 +23,7 @@ router = APIRouter(prefix="/api/jobs", tags=["jobs"])
 Status = Literal["queued", "running", "succeeded", "failed", "cancelled", "interrupted"]
 
 
-def get_jobs(request: Request) -> JobRunner:
+async def get_jobs(request: Request) -> JobRunner:
     """The job runner of the app serving ``request``."""
     runner: JobRunner = request.app.state.jobs
     return runner

@@ -86,7 +86,7 @@ def descriptor_file(root: Path, jobs: Any, ref: str) -> tuple[Path, ConfinedFile
     return path, ConfinedFiles(path.parent, label=f"the result of job {record.id[:8]}")
 
 
-def get_jobs(request: Request) -> Any:
+async def get_jobs(request: Request) -> Any:
     """This app's job runner (``odoviz_server.jobs.JobRunner``), or None where it runs no jobs."""
     return getattr(request.app.state, "jobs", None)
 

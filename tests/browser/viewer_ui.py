@@ -10,6 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
+try:
+    from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
+except ImportError:  # the browser tests skip without playwright; this module must still import
+    PlaywrightTimeoutError = TimeoutError  # type: ignore[misc, assignment]
+
 #: Where the scene shows and the GUI does not: left of the control panel, below viser's software-GL
 #: toast (top left), above the axes gizmo (bottom left). (x0, y0, x1, y1) pixels of a 1200x800 page.
 SCENE_BOX = (0, 160, 790, 740)
@@ -22,10 +27,21 @@ def field(page: Any, label: str) -> Any:
                         "/ancestor::div[.//input[not(@type='hidden')]][1]//input[not(@type='hidden')]").first
 
 
-def choose(page: Any, label: str, option: str) -> None:
-    """Pick ``option`` in the dropdown labelled ``label``."""
-    page.get_by_label(label, exact=True).click()
-    page.get_by_role("option", name=option, exact=True).click()
+def choose(page: Any, label: str, option: str, attempts: int = 4) -> None:
+    """Pick ``option`` in the dropdown labelled ``label``.
+
+    The server may re-send the dropdown's options while it is open (a panel refreshing after a load
+    lands), and the re-rendered Select closes its list: the click then waits for an option that is
+    gone. So each try opens the list anew and waits a bounded time for the option."""
+    for attempt in range(attempts):
+        page.get_by_label(label, exact=True).click()
+        try:
+            page.get_by_role("option", name=option, exact=True).click(timeout=30_000)
+            return
+        except PlaywrightTimeoutError:
+            if attempt == attempts - 1:
+                raise
+            page.keyboard.press("Escape")
 
 
 def set_number(page: Any, label: str, value: float) -> None:
