@@ -26,7 +26,7 @@ from odoviz_server.errors import ConfError, NotFoundError, ParseError
 from odoviz_server.io.confined import UNCONFINED, ConfinedFiles
 from odoviz_server.io.textio import data_lines, line_of_row, require_increasing
 from odoviz_server.model.geo import lla_to_enu
-from odoviz_server.model.interpolate import Bracket, bracket, heading_at, lerp
+from odoviz_server.model.interpolate import Bracket, bracket, heading_at, lerp, next_rows
 from odoviz_server.model.parser_base import Offsets, Parser, Progress, SamplingDefaults
 from odoviz_server.model.rotations import euler_zyx_to_wxyz, euler_zyx_to_wxyz_rows, slerp_rows
 from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
@@ -217,8 +217,10 @@ def _fixed_width_stamps(data: bytes) -> np.ndarray | None:
     width = int(first[0])
     if (first != width).any():
         return None
-    # Rows of a sliding-window view: each gathered row is one copy of `width` contiguous bytes.
-    codes = np.lib.stride_tricks.sliding_window_view(b, width)[starts] - np.uint8(48)
+    # The first fields as `width`-byte strings gathered from a view of the buffer (one memcpy each;
+    # a sliding-window view's rows went element by element, 2.5x slower), then their digits.
+    fields = np.ndarray((len(b) - width + 1,), f"S{width}", data, 0, (1,))[starts]
+    codes = fields.view(np.uint8).reshape(len(starts), width) - np.uint8(48)
     return codes.astype(np.int64) @ 10 ** np.arange(width - 1, -1, -1, dtype=np.int64)
 
 
@@ -330,7 +332,7 @@ def _slerp_rpy(rpy: tuple[np.ndarray, np.ndarray, np.ndarray], b: Bracket) -> np
     records around each query to quaternions (cheaper than all R of them), both in one call on
     (4, 2Q) rows, and returns (Q, 4)."""
     q = len(b.lower)
-    rows = np.concatenate([b.lower, np.minimum(b.lower + 1, len(rpy[0]) - 1)])
+    rows = np.concatenate([b.lower, next_rows(b, len(rpy[0]))])
     ends = euler_zyx_to_wxyz_rows(*(np.take(c, rows) for c in rpy))
     return np.ascontiguousarray(slerp_rows(ends[:, :q], ends[:, q:], b.fraction).T)
 

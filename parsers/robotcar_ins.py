@@ -22,7 +22,7 @@ import pyproj
 from odoviz_server.io.confined import ConfinedFiles
 from odoviz_server.io.textio import decimal_names, fast_numeric_columns
 from odoviz_server.model.geo import lla_to_enu, utm_epsg
-from odoviz_server.model.interpolate import Bracket, bracket, lerp
+from odoviz_server.model.interpolate import Bracket, bracket, lerp, wrap_360
 from odoviz_server.model.parser_base import Progress, no_progress
 from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 from odoviz_server.parsers._robotcar import (
@@ -65,8 +65,9 @@ class RobotCarInsParser(RobotCarParser):
         conf = self.resolve_conf(conf)
         progress(0.0, f"reading {path.name}")
         c = read_ins_columns(path, self.files)
-        # yaw is the heading in radians, 0 = north, clockwise seen from above (NED).
-        rec = Records(timestamps_us=c[0], lla=(c[2], c[3], c[4]), headings_deg=np.mod(np.degrees(c[14]), 360.0),
+        # yaw is the heading in radians, 0 = north, clockwise seen from above (NED); wrap_360 is
+        # np.mod(·, 360) without its division (the same numbers).
+        rec = Records(timestamps_us=c[0], lla=(c[2], c[3], c[4]), headings_deg=wrap_360(np.degrees(c[14])),
                       rpy_rad=(c[12], c[13], c[14]))
         ned = (c[5], c[6], c[7])
         # Positions from latitude/longitude (pyproj over every pose) only where the UTM columns

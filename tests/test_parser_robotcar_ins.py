@@ -417,3 +417,29 @@ def test_any_corruption_gives_parse_error_or_parses(ins, tmp_path: Path, cut: in
         assert e.file == str(path)
     else:
         assert len(t) >= 1 and t.timestamps_us.dtype == np.int64
+
+
+def test_headings_are_np_mod_of_the_yaw_to_the_bit(ins, tmp_path: Path) -> None:
+    # wrap_360 replaces np.mod(np.degrees(yaw), 360): the same float64 values, -0.0 included.
+    yaws = ["0.000000", "-0.000000", "-3.141593", "6.283185", "-6.283185", "4.681977", "-0.000001", "3.141593"]
+    lines = []
+    for row, yaw in zip(_rows(len(yaws)), yaws, strict=True):
+        f = row.split(",")
+        f[14] = yaw
+        lines.append(",".join(f))
+    t = ins.load(_write(tmp_path, HEADER + "\n" + "\n".join(lines) + "\n"), {"poses_at": "records"})
+    want = np.mod(np.degrees(np.array([float(y) for y in yaws])), 360.0)
+    assert np.array_equal(t.headings_deg, want) and np.array_equal(np.signbit(t.headings_deg), np.signbit(want))
+
+
+@pytest.mark.parametrize("width", [1, 9, 16, 18])
+def test_fixed_width_stamps_read_every_digit(width: int) -> None:
+    rng = np.random.default_rng(width)
+    low, high = 10 ** (width - 1), 10**width - 1
+    stamps = np.sort(rng.integers(low, high, 500, dtype=np.int64, endpoint=True)) if width > 1 else np.arange(1, 10)
+    text = "".join(f"{s} {1 + i % 123}\n" for i, s in enumerate(stamps.tolist())).encode()
+    got = _robotcar._fixed_width_stamps(text)
+    assert got is not None and got.dtype == np.int64 and np.array_equal(got, stamps)
+    # One stamp of another width, or a stray character: not this reader's file (None).
+    assert _robotcar._fixed_width_stamps(text + f"{10**width} 1\n".encode()) is None
+    assert _robotcar._fixed_width_stamps(text.replace(b" 1\n", b" 1\r\n", 1)) is None

@@ -71,3 +71,43 @@ def test_slerp_of_equal_quaternions_is_stable():
 def test_yaw_from_quaternion(yaw_deg):
     q = rot.euler_zyx_to_wxyz(np.array([0.05]), np.array([-0.02]), np.array([np.radians(yaw_deg)]))
     assert rot.yaw_deg_from_wxyz(q)[0] == pytest.approx(yaw_deg % 360, abs=1e-9)
+
+
+def test_sin_cos_from_the_half_angle_tangent_matches_numpy() -> None:
+    # Within a few ulp of libm's sin and cos everywhere, including near ±π/2 (where cos uses
+    # (1 − u)(1 + u)), at ±π, at 2π (tan(π) is finite in floating point) and on large angles.
+    rng = np.random.default_rng(7)
+    x = np.concatenate([rng.uniform(-7, 7, 50_000), rng.uniform(-1e4, 1e4, 5_000),
+                        np.pi / 2 + rng.uniform(-1e-6, 1e-6, 1_000),
+                        [0.0, -0.0, np.pi, -np.pi, 2 * np.pi, np.pi / 2, -np.pi / 2, 1e-300, 5e-324]])
+    sin, cos = rot.sin_cos(x)
+    assert cos is not None
+    assert np.max(np.abs(sin - np.sin(x))) <= 5e-16
+    assert np.max(np.abs(cos - np.cos(x))) <= 5e-16
+    assert sin[-9] == 0.0 and cos[-9] == 1.0  # exact at zero
+    rows = x[:300].reshape(3, 100)  # any shape
+    only_sin, none = rot.sin_cos(rows, want_cos=False)
+    assert none is None and only_sin.shape == (3, 100) and np.allclose(only_sin, np.sin(rows), atol=5e-16, rtol=0)
+    with np.errstate(invalid="ignore"):
+        bad_sin, bad_cos = rot.sin_cos(np.array([np.nan, np.inf, -np.inf]))
+    assert bad_cos is not None and np.isnan(bad_sin).all() and np.isnan(bad_cos).all()
+
+
+def test_euler_and_slerp_rows_agree_with_libm_trigonometry() -> None:
+    # euler_zyx_to_wxyz_rows / slerp_rows use sin_cos; the quaternions equal those from numpy's
+    # sin and cos to 1e-15 (the benchmark's saved RobotCar outputs: within 4.5e-16).
+    rng = np.random.default_rng(3)
+    r, p, y = rng.uniform(-np.pi, np.pi, (3, 2_000))
+    c, s = np.cos(np.array([r, p, y]) / 2), np.sin(np.array([r, p, y]) / 2)
+    want = np.array([c[0] * c[1] * c[2] + s[0] * s[1] * s[2], s[0] * c[1] * c[2] - c[0] * s[1] * s[2],
+                     c[0] * s[1] * c[2] + s[0] * c[1] * s[2], c[0] * c[1] * s[2] - s[0] * s[1] * c[2]])
+    q = rot.euler_zyx_to_wxyz_rows(r, p, y)
+    assert np.max(np.abs(q - want)) <= 1e-15
+    t = rng.uniform(0, 1, 1_000)
+    q0, q1 = q[:, :1_000], q[:, 1_000:]
+    dot = np.abs(np.sum(q0 * q1, axis=0))
+    theta = np.arccos(np.clip(dot, -1, 1))
+    sign = np.where(np.sum(q0 * q1, axis=0) < 0, -1.0, 1.0)
+    ref = (np.sin((1 - t) * theta) / np.sin(theta)) * q0 + (np.sin(t * theta) / np.sin(theta) * sign) * q1
+    ref /= np.linalg.norm(ref, axis=0)
+    assert np.max(np.abs(rot.slerp_rows(q0, q1, t) - ref)) <= 1e-13

@@ -23,7 +23,7 @@ router = APIRouter(tags=["files"])
 
 
 #: The listing's answer, for the API docs (the route returns the JSON bytes itself).
-LISTING = {200: {"content": {"application/json": {"schema": {"type": "array", "items": {
+LISTING: dict[int | str, dict[str, Any]] = {200: {"content": {"application/json": {"schema": {"type": "array", "items": {
     "type": "object", "properties": {"name": {"type": "string"}, "type": {"enum": ["file", "directory"]},
                                      "size": {"type": ["integer", "null"]}, "mtime": {"type": "string"}}}}}}}}
 

@@ -9,11 +9,11 @@ they take the nearest record's values and are flagged ``in_span = False``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from odoviz_server.errors import OdovizError
-from odoviz_server.model.geo import heading_difference_deg
 from odoviz_server.model.rotations import slerp
 
 
@@ -25,6 +25,14 @@ class Bracket:
     lower: np.ndarray
     fraction: np.ndarray
     in_span: np.ndarray
+
+    @cached_property
+    def _next(self) -> tuple[np.ndarray, int]:
+        """(``lower + 1``, its largest value or -1), computed once for all the columns interpolated
+        at these times (see :func:`next_rows`)."""
+        after = self.lower + 1
+        after.flags.writeable = False  # shared by every caller of next_rows
+        return after, int(after.max()) if len(after) else -1
 
 
 def bracket(record_times: np.ndarray, query_times: np.ndarray) -> Bracket:
@@ -52,11 +60,27 @@ def bracket(record_times: np.ndarray, query_times: np.ndarray) -> Bracket:
     return Bracket(lower.astype(np.int64), np.clip(frac, 0.0, 1.0), in_span)
 
 
+def next_rows(b: Bracket, records: int) -> np.ndarray:
+    """``np.minimum(b.lower + 1, records - 1)``, the record after each lower one: ``lower + 1``
+    (kept on the bracket) when that stays within the records, as it does for more than one record."""
+    after, top = b._next
+    return np.minimum(after, records - 1) if top > records - 1 else after
+
+
 def lerp(values: np.ndarray, b: Bracket) -> np.ndarray:
-    """Linear interpolation of (R, ...) ``values`` at the bracketed query times."""
+    """Linear interpolation of (R, ...) ``values`` at the bracketed query times:
+    ``lo + fraction · (hi − lo)`` (1-D values by ``np.take``, in place: the same numbers)."""
     v = np.asarray(values, np.float64)
+    upper = next_rows(b, len(v))
+    if v.ndim == 1:
+        lo = np.take(v, b.lower)
+        out = np.take(v, upper)
+        out -= lo
+        out *= b.fraction
+        out += lo
+        return out
     lo = v[b.lower]
-    hi = v[np.minimum(b.lower + 1, len(v) - 1)]
+    hi = v[upper]
     f = b.fraction.reshape((-1,) + (1,) * (v.ndim - 1))
     return lo + f * (hi - lo)
 
@@ -64,12 +88,36 @@ def lerp(values: np.ndarray, b: Bracket) -> np.ndarray:
 def slerp_at(wxyz: np.ndarray, b: Bracket) -> np.ndarray:
     """Slerp of (R, 4) unit quaternions at the bracketed query times."""
     q = np.asarray(wxyz, np.float64)
-    return slerp(q[b.lower], q[np.minimum(b.lower + 1, len(q) - 1)], b.fraction)
+    return slerp(q[b.lower], q[next_rows(b, len(q))], b.fraction)
+
+
+def wrap_360(degrees: np.ndarray) -> np.ndarray:
+    """``np.mod(degrees, 360.0)``, the same numbers (signed zeros included), without its division
+    when every value lies in [-360, 720), as headings and their sums with a difference do:
+    there ``fmod`` is the value itself or the value − 360 (exact), and np.mod then adds 360 to a
+    negative one and gives +0.0 for a zero. A fresh array."""
+    d = np.asarray(degrees, np.float64)
+    if not d.size or not (float(d.min()) >= -360.0 and float(d.max()) < 720.0):
+        return np.mod(d, 360.0)
+    out = np.add(d, 0.0)  # a copy in which -0.0 is +0.0, as np.mod gives
+    high = d >= 360.0  # taken before the step below: -1e-20 + 360 rounds to 360.0, and stays (np.mod too)
+    np.add(out, 360.0, out=out, where=d < 0.0)
+    np.subtract(out, 360.0, out=out, where=high)  # zeros from either step are +0.0
+    return out
 
 
 def heading_at(headings_deg: np.ndarray, b: Bracket) -> np.ndarray:
-    """Wrap-safe interpolation of (R,) headings in degrees: 350° and 10° meet at 0°, not 180°."""
+    """Wrap-safe interpolation of (R,) headings in degrees: 350° and 10° meet at 0°, not 180°.
+
+    ``(lo + fraction · geo.heading_difference_deg(lo, hi)) mod 360``, the same operations, the
+    modulo by :func:`wrap_360` where the headings lie in [-360, 720) (else np.mod)."""
     h = np.asarray(headings_deg, np.float64)
-    lo = h[b.lower]
-    hi = h[np.minimum(b.lower + 1, len(h) - 1)]
-    return np.mod(lo + b.fraction * heading_difference_deg(lo, hi), 360.0)
+    lo = np.take(h, b.lower)
+    diff = np.take(h, next_rows(b, len(h)))
+    diff -= lo
+    diff += 180.0
+    diff = wrap_360(diff)
+    diff -= 180.0  # geo.heading_difference_deg(lo, hi): (hi - lo + 180) % 360 - 180
+    diff *= b.fraction
+    diff += lo
+    return wrap_360(diff)
