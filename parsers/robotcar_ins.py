@@ -21,8 +21,8 @@ import pyproj
 
 from odoviz_server.io.confined import ConfinedFiles
 from odoviz_server.io.textio import decimal_names, fast_numeric_columns
-from odoviz_server.model.geo import lla_to_enu, utm_epsg
-from odoviz_server.model.interpolate import Bracket, bracket, lerp, wrap_360
+from odoviz_server.model.geo import lla_to_enu, utm_epsg, wrap_360
+from odoviz_server.model.interpolate import Bracket, bracket, lerp
 from odoviz_server.model.parser_base import Progress, no_progress
 from odoviz_server.model.trajectory import Trajectory, TrajectoryMeta
 from odoviz_server.parsers._robotcar import (

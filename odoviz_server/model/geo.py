@@ -74,8 +74,26 @@ def haversine_m(lat1: np.ndarray, lon1: np.ndarray, lat2: np.ndarray, lon2: np.n
 
 
 def heading_difference_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Signed smallest difference ``b - a`` of headings in degrees, wrapped to [-180, 180)."""
-    return (np.asarray(b, np.float64) - np.asarray(a, np.float64) + 180.0) % 360.0 - 180.0
+    """Signed smallest difference ``b - a`` of headings in degrees, wrapped to [-180, 180):
+    ``(b - a + 180) mod 360 - 180``, the modulo by :func:`wrap_360` (np.mod's numbers)."""
+    wrapped = wrap_360(np.asarray(b, np.float64) - np.asarray(a, np.float64) + 180.0)
+    wrapped -= 180.0
+    return wrapped
+
+
+def wrap_360(degrees: np.ndarray) -> np.ndarray:
+    """``np.mod(degrees, 360.0)``, the same numbers (signed zeros included), without its division
+    when every value lies in [-360, 720), as headings and their sums with a difference do:
+    there ``fmod`` is the value itself or the value − 360 (exact), and np.mod then adds 360 to a
+    negative one and gives +0.0 for a zero. A fresh array (np.mod's own answer for a scalar)."""
+    d = np.asarray(degrees, np.float64)
+    if not d.ndim or not d.size or not (float(d.min()) >= -360.0 and float(d.max()) < 720.0):
+        return np.mod(d, 360.0)
+    out = np.add(d, 0.0)  # a copy in which -0.0 is +0.0, as np.mod gives
+    high = d >= 360.0  # taken before the step below: -1e-20 + 360 rounds to 360.0, and stays (np.mod too)
+    np.add(out, 360.0, out=out, where=d < 0.0)
+    np.subtract(out, 360.0, out=out, where=high)  # zeros from either step are +0.0
+    return out
 
 
 def step_lengths_m(positions_xyz_m: np.ndarray | None = None, gps_lla: np.ndarray | None = None,

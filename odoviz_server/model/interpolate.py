@@ -14,6 +14,7 @@ from functools import cached_property
 import numpy as np
 
 from odoviz_server.errors import OdovizError
+from odoviz_server.model.geo import heading_difference_deg, wrap_360
 from odoviz_server.model.rotations import slerp
 
 
@@ -91,33 +92,11 @@ def slerp_at(wxyz: np.ndarray, b: Bracket) -> np.ndarray:
     return slerp(q[b.lower], q[next_rows(b, len(q))], b.fraction)
 
 
-def wrap_360(degrees: np.ndarray) -> np.ndarray:
-    """``np.mod(degrees, 360.0)``, the same numbers (signed zeros included), without its division
-    when every value lies in [-360, 720), as headings and their sums with a difference do:
-    there ``fmod`` is the value itself or the value − 360 (exact), and np.mod then adds 360 to a
-    negative one and gives +0.0 for a zero. A fresh array."""
-    d = np.asarray(degrees, np.float64)
-    if not d.size or not (float(d.min()) >= -360.0 and float(d.max()) < 720.0):
-        return np.mod(d, 360.0)
-    out = np.add(d, 0.0)  # a copy in which -0.0 is +0.0, as np.mod gives
-    high = d >= 360.0  # taken before the step below: -1e-20 + 360 rounds to 360.0, and stays (np.mod too)
-    np.add(out, 360.0, out=out, where=d < 0.0)
-    np.subtract(out, 360.0, out=out, where=high)  # zeros from either step are +0.0
-    return out
-
-
 def heading_at(headings_deg: np.ndarray, b: Bracket) -> np.ndarray:
-    """Wrap-safe interpolation of (R,) headings in degrees: 350° and 10° meet at 0°, not 180°.
-
-    ``(lo + fraction · geo.heading_difference_deg(lo, hi)) mod 360``, the same operations, the
-    modulo by :func:`wrap_360` where the headings lie in [-360, 720) (else np.mod)."""
+    """Wrap-safe interpolation of (R,) headings in degrees: 350° and 10° meet at 0°, not 180°."""
     h = np.asarray(headings_deg, np.float64)
     lo = np.take(h, b.lower)
-    diff = np.take(h, next_rows(b, len(h)))
-    diff -= lo
-    diff += 180.0
-    diff = wrap_360(diff)
-    diff -= 180.0  # geo.heading_difference_deg(lo, hi): (hi - lo + 180) % 360 - 180
-    diff *= b.fraction
-    diff += lo
-    return wrap_360(diff)
+    step = heading_difference_deg(lo, np.take(h, next_rows(b, len(h))))
+    step *= b.fraction
+    step += lo
+    return wrap_360(step)
