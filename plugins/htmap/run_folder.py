@@ -186,12 +186,14 @@ class HTMapRun:
                 self.status.content = f"Job `{job_id[:8]}` {record.status}: {100 * record.progress:.0f} % " \
                                       f"— {record.message}"
                 continue
-            self.job_id = None
             self.cancel_button.visible = False
             self.bar.visible = record.status == "succeeded"
             why = f": {record.error}" if record.error else ""
             self.status.content = f"Job `{job_id[:8]}` {record.status}{why}"
-            self.on_done(record)
+            try:
+                self.on_done(record)
+            finally:
+                self.job_id = None  # last: whoever sees no running job also sees its final state
             return
 
     def _guarded(self, action: Callable[[], object]) -> None:

@@ -145,14 +145,16 @@ class TrainingPanel:
             self.status.content = (f"Job `{record.id[:8]}` ({record.kind}) {record.status}: "
                                    f"{100 * record.progress:.0f} % — {record.message}")
             return False
-        self.job_id = None
-        self.cancel_button.visible = False
-        self.bar.visible = record.status == "succeeded"
-        why = f": {record.error}" if record.error else ""
-        self.status.content = f"Job `{record.id[:8]}` ({record.kind}) {record.status}{why}"
-        self.links.content = links_markdown(record.kind, record.id, record)
-        if record.status == "succeeded":
-            self.refresh_jobs(chosen=record.id)
+        try:
+            self.cancel_button.visible = False
+            self.bar.visible = record.status == "succeeded"
+            why = f": {record.error}" if record.error else ""
+            self.status.content = f"Job `{record.id[:8]}` ({record.kind}) {record.status}{why}"
+            self.links.content = links_markdown(record.kind, record.id, record)
+            if record.status == "succeeded":
+                self.refresh_jobs(chosen=record.id)
+        finally:
+            self.job_id = None  # last: whoever sees no running job also sees its final state
         return True
 
     def _follow(self, job_id: str) -> None:
