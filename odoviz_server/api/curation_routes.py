@@ -2,6 +2,7 @@
 
 Sampling answers in milliseconds so that the viewer can follow a slider being dragged: a
 trajectory's prefix sums are computed once (memoised) and each request is one ``sample_steps``.
+Samplings and matches are kept encoded (``api/answers.py``): a repeated one is answered from memory.
 Matching and location classes run in the thread pool; the pipelines are those of the CLI
 (``odoviz_server/curation/pipelines.py``). Export records name files relative to the data root.
 """
@@ -15,6 +16,7 @@ from fastapi import APIRouter, Query, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
 
+from odoviz_server.api.answers import AnswersDep, cached_json
 from odoviz_server.api.deps import MemoDep, SettingsDep, StoreDep
 from odoviz_server.curation import pipelines as curation
 from odoviz_server.curation.exports import Traversal, sampled_poses_record
@@ -65,26 +67,39 @@ class ExportRequest(CurationRequest):
 
 
 @router.get("/trajectories/{traj_id}/sample", response_class=Response, responses=JSON)
-def sample(traj_id: str, store: StoreDep, memo: MemoDep,
-           every_m: float | None = Query(default=None, description="τ_d in metres; default: the parser's"),
-           every_deg: float | None = Query(default=None, description="τ_θ in degrees, 'inf' = uniform; default: the parser's"),
-           ) -> Response:
+async def sample(traj_id: str, store: StoreDep, memo: MemoDep, answers: AnswersDep,
+                 every_m: float | None = Query(default=None, description="τ_d in metres; default: the parser's"),
+                 every_deg: float | None = Query(default=None, description="τ_θ in degrees, 'inf' = uniform; default: the parser's"),
+                 ) -> Response:
     """Adaptive sampling (Algorithm 1): ``{"count", "indices", "every_m", "every_deg"}``; indices are
     0-based pose positions. ∞ is written as null in the answer."""
-    kept = sampled(memo, store.get(traj_id), Sampling(every_m=every_m, every_deg=every_deg))
-    return _json({"id": traj_id, "count": len(kept.indices), "indices": kept.indices,
-                  "every_m": threshold_to_json(kept.every_m), "every_deg": threshold_to_json(kept.every_deg)})
+    def encode() -> bytes:
+        kept = sampled(memo, store.get(traj_id), Sampling(every_m=every_m, every_deg=every_deg))
+        return to_json({"id": traj_id, "count": len(kept.indices), "indices": kept.indices,
+                        "every_m": threshold_to_json(kept.every_m), "every_deg": threshold_to_json(kept.every_deg)})
+
+    store.check_known(traj_id)
+    return await cached_json(answers, ("sample", traj_id, every_m, every_deg), encode)
 
 
 @router.post("/curation/match", response_class=Response, responses=JSON)
-async def match(body: CurationRequest, store: StoreDep, memo: MemoDep) -> Response:
+async def match(body: CurationRequest, store: StoreDep, memo: MemoDep, answers: AnswersDep) -> Response:
     """Pose correspondences (Eq. 3.1) of the reference's queries in each target traversal."""
-    reference, targets = _traversals(store, body, need_targets=True)
-    params = MatchParams.from_dict(body.params)
-    queries, _ = query_positions(memo, store.get(body.reference), body)
-    found = await run_in_threadpool(curation.match, reference, queries, targets, params)
-    return _json({"reference": body.reference, "queries": queries, "params": params.to_dict(),
-                  "targets": [matches_json(t, m) for t, m in zip(body.targets, found, strict=True)]})
+    def encode() -> bytes:
+        reference, targets = _traversals(store, body, need_targets=True)
+        params = MatchParams.from_dict(body.params)
+        queries, _ = query_positions(memo, store.get(body.reference), body)
+        found = curation.match(reference, queries, targets, params)
+        return to_json({"reference": body.reference, "queries": queries, "params": params.to_dict(),
+                        "targets": [matches_json(t, m) for t, m in zip(body.targets, found, strict=True)]})
+
+    for traj_id in (body.reference, *body.targets):
+        store.check_known(traj_id)
+    if not isinstance(body.queries, str):  # explicit positions: too many keys to be worth keeping
+        return Response(await run_in_threadpool(encode), media_type="application/json")
+    key = ("match", body.reference, tuple(body.targets), body.queries, body.sampling.every_m,
+           body.sampling.every_deg, tuple(sorted((body.params or {}).items())))
+    return await cached_json(answers, key, encode)
 
 
 @router.post("/curation/locations", response_class=Response, responses=JSON)

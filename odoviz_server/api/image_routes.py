@@ -8,6 +8,7 @@ from pathlib import PurePosixPath
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
 
 from odoviz_server.api.deps import RegistryDep, SettingsDep, StoreDep
 from odoviz_server.errors import NotFoundError
@@ -46,7 +47,7 @@ ImageCacheDep = Annotated[ImageCache, Depends(get_image_cache)]
                        404: {"description": "unknown trajectory, or no image file and placeholder=false"},
                        413: {"description": "an image over Settings.max_image_pixels (LimitError)"},
                        422: {"description": "index out of range, unknown camera, unreadable image"}})
-def pose_image_jpeg(
+async def pose_image_jpeg(
     traj_id: str, index: int, request: Request, store: StoreDep, settings: SettingsDep, cache: ImageCacheDep,
     camera: str | None = Query(default=None, description="camera variant; the trajectory's default when omitted"),
     max_size: int | None = Query(default=None, ge=16, le=8192, description="longest side in pixels (never enlarged)"),
@@ -54,13 +55,23 @@ def pose_image_jpeg(
                                     description="answer a generated image (200) instead of 404 when missing"),
 ) -> Response:
     """The image of pose ``index`` (0-based position) of a loaded trajectory as ``image/jpeg``."""
-    ref = pose_image_ref(store.get(traj_id), index, camera, settings.data_root)
-    if ref.path is None or not ref.exists:
-        if not placeholder_image:
-            raise NotFoundError(f"no image file for pose {index}" + (f" ({ref.camera})" if ref.camera else "")
-                                + f": {ref.name}")
-        return _placeholder(ref.name, max_size)
-    return _jpeg(ref, max_size, request, cache)
+    loaded = store.in_memory(traj_id)
+    if loaded is not None:  # an image already encoded: a few stats on the event loop, no thread hand-off
+        ref = pose_image_ref(loaded, index, camera, settings.data_root)
+        key = None if ref.path is None else ImageCache.key(ref.path, ref.bayer, max_size)
+        if key is not None and (data := cache.get(key)) is not None:
+            return _encoded(data, key, request)
+
+    def answer() -> Response:
+        ref = pose_image_ref(store.get(traj_id), index, camera, settings.data_root)
+        if ref.path is None or not ref.exists:
+            if not placeholder_image:
+                raise NotFoundError(f"no image file for pose {index}" + (f" ({ref.camera})" if ref.camera else "")
+                                    + f": {ref.name}")
+            return _placeholder(ref.name, max_size)
+        return _jpeg(ref, max_size, request, cache)
+
+    return await run_in_threadpool(answer)
 
 
 def _placeholder(name: str, max_size: int | None) -> Response:
@@ -73,12 +84,23 @@ def _jpeg(ref: PoseImageRef, max_size: int | None, request: Request, cache: Imag
     if ref.path is None:
         raise NotFoundError(ref.name)
     key = ImageCache.key(ref.path, ref.bayer, max_size)
-    etag = '"' + hashlib.sha256(repr(key).encode()).hexdigest()[:20] + '"'
+    if request.headers.get("if-none-match") == _etag(key):  # the client has it: no decoding
+        return _encoded(b"", key, request)
+    max_pixels = request.app.state.settings.max_image_pixels  # checked on the header, before decoding
+    return _encoded(pose_jpeg(ref, max_size, cache, max_pixels, key), key, request)
+
+
+def _etag(key: tuple[object, ...] | None) -> str:
+    return '"' + hashlib.sha256(repr(key).encode()).hexdigest()[:20] + '"'
+
+
+def _encoded(data: bytes, key: tuple[object, ...] | None, request: Request) -> Response:
+    """The JPEG ``data`` of cache key ``key`` with its ETag; 304 when the client has that one."""
+    etag = _etag(key)
     headers = {"ETag": etag, "Cache-Control": "no-cache"}
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers=headers)
-    max_pixels = request.app.state.settings.max_image_pixels  # checked on the header, before decoding
-    return Response(pose_jpeg(ref, max_size, cache, max_pixels), media_type="image/jpeg", headers=headers)
+    return Response(data, media_type="image/jpeg", headers=headers)
 
 
 def raw_bayer_pattern(registry: Registry, relative: str) -> str | None:

@@ -12,6 +12,7 @@ from fastapi import APIRouter, Query, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
 
+from odoviz_server.api.answers import AnswersDep, cached_json
 from odoviz_server.api.deps import SettingsDep, StoreDep
 from odoviz_server.errors import ConfError
 from odoviz_server.model.columns import pose_columns, to_json
@@ -30,14 +31,20 @@ class LoadRequest(BaseModel):
     conf: dict[str, Any] | None = Field(default=None, description="parser conf; unknown keys are an error")
 
 
-@router.post("")
-async def load(body: LoadRequest, settings: SettingsDep, store: StoreDep) -> dict[str, Any]:
+@router.post("", response_class=Response,
+             responses={200: {"content": {"application/json": {}},
+                              "description": "the trajectory's summary with `id` and `from_cache`"}})
+async def load(body: LoadRequest, settings: SettingsDep, store: StoreDep) -> Response:
     """Load (or find already loaded) a trajectory; answers its summary with ``id`` and ``from_cache``."""
-    target = resolve_in_root(settings.data_root, body.path)
-    if target.is_dir():
-        raise ConfError(f"{body.path!r} is a directory; give a trajectory file")
-    loaded = await run_in_threadpool(store.open, target, body.parser, body.conf)
-    return {**loaded.summary, "from_cache": loaded.from_cache}
+    def opened() -> bytes:
+        target = resolve_in_root(settings.data_root, body.path)
+        if target.is_dir():
+            raise ConfError(f"{body.path!r} is a directory; give a trajectory file")
+        loaded = store.open(target, body.parser, body.conf)
+        return to_json({**loaded.summary, "from_cache": loaded.from_cache})
+
+    # orjson in the worker too: the summary is a few kB that FastAPI's own encoder walks slowly.
+    return Response(await run_in_threadpool(opened), media_type="application/json")
 
 
 @router.get("")
@@ -55,10 +62,11 @@ def summary(traj_id: str, store: StoreDep) -> dict[str, Any]:
 @router.get("/{traj_id}/poses", response_class=Response,
             responses={200: {"content": {"application/json": {}},
                              "description": '{"n": N, "fields": {name: column}}'}})
-def poses(traj_id: str, store: StoreDep,
-          fields: str | None = Query(default=None, description="comma-separated, e.g. 'position,image.stereo_centre'")
-          ) -> Response:
+async def poses(traj_id: str, store: StoreDep, answers: AnswersDep,
+                fields: str | None = Query(default=None, description="comma-separated, e.g. 'position,image.stereo_centre'")
+                ) -> Response:
     """The poses as columns (see ``odoviz_server.model.columns``); NaN is null; 422 for an unknown field."""
     wanted = [f.strip() for f in fields.split(",") if f.strip()] if fields else None
-    columns = pose_columns(store.get(traj_id).trajectory, wanted)
-    return Response(to_json(columns), media_type="application/json")
+    store.check_known(traj_id)
+    return await cached_json(answers, ("poses", traj_id, None if wanted is None else tuple(wanted)),
+                             lambda: to_json(pose_columns(store.get(traj_id).trajectory, wanted)))

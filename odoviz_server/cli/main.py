@@ -30,6 +30,7 @@ from odoviz_server.model.thresholds import threshold_text
 
 EXIT_BAD_INPUT = 2
 EXIT_BUG = 1
+GIL_SWITCH_INTERVAL_S = 0.001  # see cmd_serve
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -146,6 +147,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     print(f"3D viewer: http://{settings.host}:{settings.port}/viewer/", file=sys.stderr)
     print("accounts: " + ("on (log in; `odoviz users` manages them)" if auth == "password"
                           else "off (auth none: anyone reaching the port is trusted)"), file=sys.stderr)
+    # Threads that do file I/O (listings, loads, image decoding) wait for the GIL after each system
+    # call while the event loop runs; 1 ms instead of 5 lets them in sooner (docs/deploy.md, Figures).
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     # uvicorn believes X-Forwarded-Proto/-For only from the same proxies as the session cookie's Secure flag.
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning", ws_max_size=64 * 2**20,
                 forwarded_allow_ips=settings.trusted_proxies)

@@ -31,7 +31,7 @@ from __future__ import annotations
 import fnmatch
 import os
 import stat as stat_module
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -110,7 +110,7 @@ class ConfinedFiles:
             return Path(os.path.realpath(path))
         if not self._lexically_inside(path):
             raise PathError(f"{self.shown(path)!r} lies outside {self.label}")
-        real = _realpath(path, self.shown(path))
+        real = _realpath(path, self.shown)
         if not real.is_relative_to(self._real_root):
             raise PathError(f"{self.shown(path)!r} leads outside {self.label} through a symlink")
         return real
@@ -269,12 +269,13 @@ class ConfinedFiles:
             raise PathError(f"{self.shown(path)!r} leads outside {self.label}")
 
 
-def _realpath(path: Path, shown: str) -> Path:
-    """``os.path.realpath`` with loops and over-long names as PathError."""
+def _realpath(path: Path, shown: Callable[[Path], str]) -> Path:
+    """``os.path.realpath`` with loops and over-long names as PathError naming ``shown(path)``
+    (called only then: it resolves the root again, a cost every successful open would pay)."""
     try:
         return Path(os.path.realpath(path))
     except (OSError, RuntimeError, ValueError) as e:
-        raise PathError(f"{shown!r}: cannot resolve ({type(e).__name__})") from None
+        raise PathError(f"{shown(path)!r}: cannot resolve ({type(e).__name__})") from None
 
 
 #: The opener of parsers built without one (see :class:`ConfinedFiles` ``root=None``).

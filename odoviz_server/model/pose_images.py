@@ -7,8 +7,6 @@ Bayer mosaics; the parser names each camera's pattern in a ``bayer_patterns`` cl
 
 from __future__ import annotations
 
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +16,7 @@ import numpy as np
 from odoviz_server.errors import ConfError, LimitError, NotFoundError, ParseError, PathError
 from odoviz_server.io import pending
 from odoviz_server.io.image_size import image_size
+from odoviz_server.model.bytes_lru import BytesLRU
 from odoviz_server.model.trajectory_store import LoadedTrajectory
 from odoviz_server.settings import DEFAULT_MAX_IMAGE_PIXELS
 
@@ -217,16 +216,12 @@ def pose_image(loaded: LoadedTrajectory, index: int, camera: str | None, max_siz
 
 
 # -- cache -----------------------------------------------------------------------------------------
-class ImageCache:
-    """A thread-safe LRU of encoded images keyed by file identity and rendering (path, mtime, size,
-    Bayer pattern, max_size), bounded by total bytes; a changed file changes its key, so no entry
-    is ever stale."""
+class ImageCache(BytesLRU):
+    """Encoded images keyed by file identity and rendering (path, mtime, size, Bayer pattern,
+    max_size), at most ``max_bytes`` of them; a changed file changes its key."""
 
     def __init__(self, max_bytes: int = 64 << 20) -> None:
-        self.max_bytes = max_bytes
-        self._items: OrderedDict[tuple[object, ...], bytes] = OrderedDict()
-        self._bytes = 0
-        self._lock = threading.Lock()
+        super().__init__(max_bytes)
 
     @staticmethod
     def key(path: Path, bayer: str | None, max_size: int | None) -> tuple[object, ...] | None:
@@ -237,39 +232,22 @@ class ImageCache:
             return None
         return str(path.resolve()), st.st_mtime_ns, st.st_size, bayer, max_size
 
-    def get(self, key: tuple[object, ...]) -> bytes | None:
-        with self._lock:
-            data = self._items.get(key)
-            if data is not None:
-                self._items.move_to_end(key)
-            return data
-
-    def put(self, key: tuple[object, ...], data: bytes) -> None:
-        if len(data) > self.max_bytes:
-            return
-        with self._lock:
-            old = self._items.pop(key, None)
-            self._bytes += len(data) - (len(old) if old is not None else 0)
-            self._items[key] = data
-            while self._bytes > self.max_bytes:
-                _, dropped = self._items.popitem(last=False)
-                self._bytes -= len(dropped)
-
-    def __len__(self) -> int:
-        return len(self._items)
-
 
 def pose_jpeg(ref: PoseImageRef, max_size: int | None, cache: ImageCache | None = None,
-              max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> bytes:
+              max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS, key: tuple[object, ...] | None = None) -> bytes:
     """JPEG bytes of the existing image ``ref`` fitted to ``max_size``, through ``cache``.
 
+    Args:
+        key: ``ImageCache.key(ref.path, ref.bayer, max_size)`` where the caller has it already
+            (a route that made its ETag from it), else it is computed here.
     Raises:
         NotFoundError: the file is missing. ParseError: it cannot be decoded.
         LimitError: it has more than ``max_pixels`` pixels (checked before decoding).
     """
     if ref.path is None:
         raise NotFoundError(ref.name)
-    key = ImageCache.key(ref.path, ref.bayer, max_size) if cache is not None else None
+    if key is None and cache is not None:
+        key = ImageCache.key(ref.path, ref.bayer, max_size)
     if cache is not None and key is not None and (hit := cache.get(key)) is not None:
         return hit
     data = encode_jpeg(fit(load_image(ref.path, ref.bayer, max_pixels), max_size))

@@ -131,6 +131,7 @@ def companion_stamps(path: Path, parser: type[Parser], conf: dict[str, Any],
 #: companion, and the companion, when ``files`` last allowed it (see :func:`_companion_stamp`).
 _ALLOWED: dict[tuple[str, str], tuple[tuple[int, ...], ...]] = {}
 _ALLOWED_MAX = 4096
+_DETECTED_KEPT = 1024  # files whose detected parser the store remembers (a few hundred bytes each)
 
 
 def _companion_stamp(companion: Path, files: ConfinedFiles) -> list[Any]:
@@ -257,6 +258,7 @@ class TrajectoryStore:
         self._key_locks: dict[str, threading.Lock] = {}
         self._memory: OrderedDict[str, LoadedTrajectory] = OrderedDict()
         self._known: dict[str, _Record] = {}
+        self._detected: OrderedDict[tuple[str, SourceStamp], str] = OrderedDict()  # see _detect
 
     @classmethod
     def from_settings(cls, registry: ParserLookup, settings: Settings) -> TrajectoryStore:
@@ -284,7 +286,7 @@ class TrajectoryStore:
             self.files.resolve(path)  # callers resolved it already; a second look costs one realpath
         source = stamp(path)
         # Detect on the path as the user named it: its folders (e.g. "kitti/poses") carry the keywords.
-        parser_cls = self.registry.parser(parser) if parser else self.registry.detect(path)
+        parser_cls = self.registry.parser(parser) if parser else self._detect(path, source)
         resolved = parser_cls.resolve_conf(conf)
         files = self.files_for(path, parser_cls)
         key = cache_key(source, parser_cls, resolved, companion_stamps(path, parser_cls, resolved, files))
@@ -309,11 +311,38 @@ class TrajectoryStore:
         with self._lock:
             record = self._known.get(traj_id)
         if record is None:
-            raise NotFoundError(f"no loaded trajectory with id {traj_id!r}")
+            raise _unknown(traj_id)
         loaded = self.open(record.path, record.parser, record.conf)
         if loaded.id != traj_id:
             raise NotFoundError(f"trajectory {traj_id!r}: its file changed since it was loaded; load it again")
         return loaded
+
+    def _detect(self, path: Path, source: SourceStamp) -> type[Parser]:
+        """``registry.detect(path)``, remembered per path as named and file stamp: detection reads
+        the file's head, which a reopen of an unchanged file need not do again."""
+        key = (str(path), source)
+        with self._lock:
+            name = self._detected.get(key)
+        if name is not None:
+            return self.registry.parser(name)
+        parser_cls = self.registry.detect(path)
+        with self._lock:
+            self._detected[key] = parser_cls.name
+            while len(self._detected) > _DETECTED_KEPT:
+                self._detected.popitem(last=False)
+        return parser_cls
+
+    def in_memory(self, traj_id: str) -> LoadedTrajectory | None:
+        """The trajectory of ``traj_id`` when it is held in memory now, else None (never reopens,
+        so an ``async`` route may call it on the event loop)."""
+        return self._from_memory(traj_id)
+
+    def check_known(self, traj_id: str) -> None:
+        """NotFoundError, as :meth:`get` raises it, unless this store has loaded ``traj_id``; never
+        reopens anything, so an ``async`` route may call it on the event loop."""
+        with self._lock:
+            if traj_id not in self._memory and traj_id not in self._known:
+                raise _unknown(traj_id)
 
     def files_for(self, path: Path, parser: type[Parser]) -> ConfinedFiles:
         """The opener a load of ``path`` by ``parser`` reads through: the data root's, or without one
@@ -430,3 +459,7 @@ def _plain(value: Any) -> Any:
 
 __all__ = ["LoadedTrajectory", "SourceStamp", "TrajectoryStore", "bind_parser", "cache_key", "read_entry", "read_npz", "stamp",
            "write_entry"]
+
+
+def _unknown(traj_id: str) -> NotFoundError:
+    return NotFoundError(f"no loaded trajectory with id {traj_id!r}")
