@@ -143,6 +143,17 @@ def test_a_reopen_sniffs_an_unchanged_file_once(shared_data: Path, tmp_path: Pat
     store.check_known(first.id)
     with pytest.raises(NotFoundError, match="no loaded trajectory"):
         store.check_known("0123456789abcdef")
+    assert store.loaded_now(source) is not None and store.loaded_now(source).id == first.id  # type: ignore[union-attr]
     stat = source.stat()
     os.utime(source, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))
+    assert store.loaded_now(source) is None and len(sniffs) == 1  # changed: not in memory, and not sniffed here
     assert store.open(source).parser.name == "kitti" and len(sniffs) == 2  # changed stamp: sniffed again
+
+
+def test_loading_a_trajectory_in_memory_takes_no_thread(client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
+    hops = counting(monkeypatch, trajectory_routes, "run_in_threadpool")
+    first = client.post("/api/trajectories", json={"path": KITTI})
+    assert first.status_code == 200 and first.json()["from_cache"] is False and len(hops) == 1
+    again = client.post("/api/trajectories", json={"path": KITTI})
+    assert again.json() == {**first.json(), "from_cache": True} and len(hops) == 1
+    assert client.post("/api/trajectories", json={"path": KITTI, "conf": {"no_such": 1}}).status_code == 422

@@ -169,3 +169,30 @@ def test_web_ui_is_served(client: TestClient) -> None:
     assert page.status_code == 200 and "text/html" in page.headers["content-type"]
     assert client.get("/static/app.js").status_code == 200
     assert client.get("/static/../odoviz_server/settings.py").status_code == 404
+
+
+def test_a_big_folder_is_finished_in_the_pool_and_listed_whole(data: Path, client: TestClient,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    from odoviz_server.api import file_routes
+
+    hops: list[int] = []
+    real = file_routes.run_in_threadpool
+
+    async def counted(*args: Any) -> Any:
+        hops.append(1)
+        return await real(*args)
+
+    monkeypatch.setattr(file_routes, "run_in_threadpool", counted)
+    assert client.get("/api/files/tum").status_code == 200 and hops == []  # small: read on the event loop
+    big = data / "big"
+    big.mkdir()
+    names = [f"{k:04d}.png" for k in range(file_routes.INLINE_ENTRIES * 2 + 3)]
+    for name in names:
+        (big / name).write_bytes(b"x" * 3)
+    os.symlink(data.parent / "secret.txt", big / "zz_out.txt")  # left out whichever part reads it
+    (big / "sub").mkdir()
+    answer = client.get("/api/files/big")
+    assert answer.status_code == 200 and hops == [1]
+    entries = answer.json()
+    assert [e["name"] for e in entries] == ["sub", *names]  # directories first, then by name; link left out
+    assert all(e["size"] == 3 for e in entries[1:])

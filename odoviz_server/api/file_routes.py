@@ -13,6 +13,7 @@ from typing import Any
 
 import orjson
 from fastapi import APIRouter, Response
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
 from odoviz_server.api.deps import SettingsDep
@@ -20,6 +21,8 @@ from odoviz_server.errors import NotFoundError
 from odoviz_server.paths import resolve_in_root
 
 router = APIRouter(tags=["files"])
+#: Entries a listing reads on the event loop; a bigger folder is finished in the thread pool.
+INLINE_ENTRIES = 64
 
 
 #: The listing's answer, for the API docs (the route returns the JSON bytes itself).
@@ -30,19 +33,48 @@ LISTING: dict[int | str, dict[str, Any]] = {200: {"content": {"application/json"
 
 @router.get("/api/files", include_in_schema=False, response_class=Response, responses=LISTING)
 @router.get("/api/files/{path:path}", response_class=Response, responses=LISTING)
-def list_files(settings: SettingsDep, path: str = "") -> Response:
+async def list_files(settings: SettingsDep, path: str = "") -> Response:
     """A directory's entries ``[{"name", "type": "file"|"directory", "size", "mtime"}]`` sorted by
     name (directories first); for a file, its single entry. ``size`` is bytes (None for directories),
     ``mtime`` ISO 8601 UTC.
 
-    Returned as JSON bytes, not a list for FastAPI to serialise: that would take a second trip
-    through the thread pool on every listing, the most frequent request of a browsing user."""
+    The most frequent request of a browsing user, so a small folder is read on the event loop (a few
+    system calls, no thread hand-off) and only a folder of more than :data:`INLINE_ENTRIES` entries
+    is finished in the thread pool. Returned as JSON bytes, not a list for FastAPI to serialise."""
     target = resolve_in_root(settings.data_root, path)
     if not target.is_dir():
         return _json([_entry(target.name, os.stat(target))])
-    base = Path(os.path.realpath(settings.data_root))
-    entries = [_entry(e.name, st) for e in _scan(target) if (st := _stat_inside(e, base)) is not None]
-    return _json(sorted(entries, key=lambda e: (e["type"] != "directory", e["name"])))
+    listing = _Listing(target, Path(os.path.realpath(settings.data_root)))
+    try:
+        if not listing.read(INLINE_ENTRIES):
+            await run_in_threadpool(listing.read, None)
+    finally:
+        listing.close()
+    return _json(sorted(listing.entries, key=lambda e: (e["type"] != "directory", e["name"])))
+
+
+class _Listing:
+    """The entries of ``folder`` read so far (symlinks out of ``base`` or broken left out)."""
+
+    def __init__(self, folder: Path, base: Path) -> None:
+        self.base = base
+        self.entries: list[dict[str, Any]] = []
+        try:
+            self._it = os.scandir(folder)
+        except PermissionError:
+            raise NotFoundError("directory cannot be read") from None
+
+    def read(self, limit: int | None) -> bool:
+        """Read up to ``limit`` more entries (None: all); True once the folder is exhausted."""
+        for k, entry in enumerate(self._it):
+            if (st := _stat_inside(entry, self.base)) is not None:
+                self.entries.append(_entry(entry.name, st))
+            if limit is not None and k + 1 >= limit:
+                return False
+        return True
+
+    def close(self) -> None:
+        self._it.close()
 
 
 def _json(entries: list[dict[str, Any]]) -> Response:
@@ -56,14 +88,6 @@ def download(settings: SettingsDep, path: str) -> FileResponse:
     if not target.is_file():
         raise NotFoundError(f"{path!r} is a directory, not a file")
     return FileResponse(target)
-
-
-def _scan(folder: Path) -> list[os.DirEntry[str]]:
-    try:
-        with os.scandir(folder) as it:
-            return list(it)
-    except PermissionError:
-        raise NotFoundError("directory cannot be read") from None
 
 
 def _stat_inside(entry: os.DirEntry[str], base: Path) -> os.stat_result | None:

@@ -1,7 +1,9 @@
 """Loading trajectories and reading their poses.
 
 Parsing is CPU work of up to seconds, so :meth:`TrajectoryStore.open` runs in the thread pool and
-the server keeps answering other requests meanwhile; concurrent loads of one file parse it once.
+the server keeps answering other requests meanwhile; concurrent loads of one file parse it once. A
+trajectory already in memory is answered on the event loop, and so are its poses once encoded
+(``api/answers.py``).
 """
 
 from __future__ import annotations
@@ -35,16 +37,18 @@ class LoadRequest(BaseModel):
              responses={200: {"content": {"application/json": {}},
                               "description": "the trajectory's summary with `id` and `from_cache`"}})
 async def load(body: LoadRequest, settings: SettingsDep, store: StoreDep) -> Response:
-    """Load (or find already loaded) a trajectory; answers its summary with ``id`` and ``from_cache``."""
-    def opened() -> bytes:
-        target = resolve_in_root(settings.data_root, body.path)
-        if target.is_dir():
-            raise ConfError(f"{body.path!r} is a directory; give a trajectory file")
-        loaded = store.open(target, body.parser, body.conf)
-        return to_json({**loaded.summary, "from_cache": loaded.from_cache})
+    """Load (or find already loaded) a trajectory; answers its summary with ``id`` and ``from_cache``.
 
-    # orjson in the worker too: the summary is a few kB that FastAPI's own encoder walks slowly.
-    return Response(await run_in_threadpool(opened), media_type="application/json")
+    One already in memory and unchanged is answered on the event loop (a few stats); a real load,
+    parsing or reading the disk cache, runs in the thread pool."""
+    target = resolve_in_root(settings.data_root, body.path)
+    if target.is_dir():
+        raise ConfError(f"{body.path!r} is a directory; give a trajectory file")
+    loaded = store.loaded_now(target, body.parser, body.conf)
+    if loaded is None:
+        loaded = await run_in_threadpool(store.open, target, body.parser, body.conf)
+    # orjson: the summary is a few kB that FastAPI's own encoder walks slowly.
+    return Response(to_json({**loaded.summary, "from_cache": loaded.from_cache}), media_type="application/json")
 
 
 @router.get("")

@@ -282,14 +282,9 @@ class TrajectoryStore:
             ParseError: from the parser; nothing is cached then.
         """
         path = Path(path)
-        if self.files is not None:
-            self.files.resolve(path)  # callers resolved it already; a second look costs one realpath
-        source = stamp(path)
-        # Detect on the path as the user named it: its folders (e.g. "kitti/poses") carry the keywords.
-        parser_cls = self.registry.parser(parser) if parser else self._detect(path, source)
-        resolved = parser_cls.resolve_conf(conf)
-        files = self.files_for(path, parser_cls)
-        key = cache_key(source, parser_cls, resolved, companion_stamps(path, parser_cls, resolved, files))
+        identity = self._identify(path, parser, conf, sniff=True)
+        assert identity is not None  # sniff=True always identifies (or raises)
+        key, parser_cls, resolved, files = identity
         hit = self._from_memory(key)
         if hit is None:
             with self._locked(key):
@@ -302,6 +297,35 @@ class TrajectoryStore:
                     return loaded
         progress(1.0, "already loaded")
         return hit
+
+    def loaded_now(self, path: Path, parser: str | None = None,
+                   conf: dict[str, Any] | None = None) -> LoadedTrajectory | None:
+        """What :meth:`open` would answer when that trajectory is in memory with its file and
+        companions unchanged, else None. Only system calls that stat, no file read (a detection is
+        used only when remembered from an earlier open), so an ``async`` route may ask on the event
+        loop before it hands a real load to the thread pool.
+
+        Raises:
+            As :meth:`open` for a path outside the root, a missing file, a bad conf or parser name.
+        """
+        identity = self._identify(Path(path), parser, conf, sniff=False)
+        return None if identity is None else self._from_memory(identity[0])
+
+    def _identify(self, path: Path, parser: str | None, conf: dict[str, Any] | None, *,
+                  sniff: bool) -> tuple[str, type[Parser], dict[str, Any], ConfinedFiles] | None:
+        """(cache key, parser class, resolved conf, opener) of a load; None when ``sniff`` is False
+        and the file would have to be read to detect its parser."""
+        if self.files is not None:
+            self.files.resolve(path)  # callers resolved it already; a second look costs one realpath
+        source = stamp(path)
+        # Detect on the path as the user named it: its folders (e.g. "kitti/poses") carry the keywords.
+        parser_cls = self.registry.parser(parser) if parser else self._detect(path, source, sniff)
+        if parser_cls is None:
+            return None
+        resolved = parser_cls.resolve_conf(conf)
+        files = self.files_for(path, parser_cls)
+        return cache_key(source, parser_cls, resolved, companion_stamps(path, parser_cls, resolved, files)), \
+            parser_cls, resolved, files
 
     def get(self, traj_id: str) -> LoadedTrajectory:
         """The trajectory loaded under ``traj_id``; NotFoundError if this store never loaded it."""
@@ -317,14 +341,17 @@ class TrajectoryStore:
             raise NotFoundError(f"trajectory {traj_id!r}: its file changed since it was loaded; load it again")
         return loaded
 
-    def _detect(self, path: Path, source: SourceStamp) -> type[Parser]:
+    def _detect(self, path: Path, source: SourceStamp, sniff: bool = True) -> type[Parser] | None:
         """``registry.detect(path)``, remembered per path as named and file stamp: detection reads
-        the file's head, which a reopen of an unchanged file need not do again."""
+        the file's head, which a reopen of an unchanged file need not do again. None when it is not
+        remembered and ``sniff`` is False."""
         key = (str(path), source)
         with self._lock:
             name = self._detected.get(key)
         if name is not None:
             return self.registry.parser(name)
+        if not sniff:
+            return None
         parser_cls = self.registry.detect(path)
         with self._lock:
             self._detected[key] = parser_cls.name
