@@ -136,3 +136,17 @@ def test_serve_picks_password_once_a_user_exists(tmp_path: Path, capsys: Any, mo
         capsys, monkeypatch, "ann's password\n")
     code, _, err = run(base, capsys, monkeypatch)
     assert code == 0 and "accounts: on" in err and started[-1].state.auth.mode == "password"
+
+
+def test_serve_runs_uvicorn_with_a_short_gil_switch_and_httptools(tmp_path: Path, capsys: Any, monkeypatch: Any) -> None:
+    """docs/decisions.md: 1 ms GIL switch interval while serving (restored after), HTTP parsed by httptools."""
+    from odoviz_server.cli.main import GIL_SWITCH_INTERVAL_S
+
+    seen: list[float] = []
+    monkeypatch.setattr(uvicorn, "run", lambda app, **kw: seen.append(sys.getswitchinterval()))
+    before = sys.getswitchinterval()
+    assert run(["serve", "--data", str(tmp_path), "--state-dir", str(tmp_path / "state")], capsys, monkeypatch)[0] == 0
+    assert seen == [GIL_SWITCH_INTERVAL_S] and sys.getswitchinterval() == before != GIL_SWITCH_INTERVAL_S
+    config = uvicorn.Config(create_app(Settings(data_root=tmp_path, state_dir=tmp_path / "state2")))
+    config.load()  # what `http="auto"` picks: the dependency's compiled parser, not h11
+    assert config.http_protocol_class.__name__ == "HttpToolsProtocol"

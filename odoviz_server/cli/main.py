@@ -149,10 +149,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
                           else "off (auth none: anyone reaching the port is trusted)"), file=sys.stderr)
     # Threads that do file I/O (listings, loads, image decoding) wait for the GIL after each system
     # call while the event loop runs; 1 ms instead of 5 lets them in sooner (docs/deploy.md, Figures).
+    previous = sys.getswitchinterval()
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-    # uvicorn believes X-Forwarded-Proto/-For only from the same proxies as the session cookie's Secure flag.
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning", ws_max_size=64 * 2**20,
-                forwarded_allow_ips=settings.trusted_proxies)
+    try:
+        # uvicorn believes X-Forwarded-Proto/-For only from the same proxies as the session cookie's Secure flag.
+        uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning", ws_max_size=64 * 2**20,
+                    forwarded_allow_ips=settings.trusted_proxies)
+    finally:
+        sys.setswitchinterval(previous)  # a caller's process (a test) keeps its own
     return 0
 
 
