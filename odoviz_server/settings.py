@@ -56,7 +56,7 @@ ENV_NAMES.update(EXECUTOR_ENV_NAMES)
 #: Requests per user (or client address without accounts) on the expensive routes, in the ``limits``
 #: package's notation ("N/second|minute|hour", several joined by ";"); "off" for none. Generous: a
 #: person using the UI never meets them, a script flooding one route does (docs/deploy.md).
-DEFAULT_RATE_LIMITS = {"load": "3000/minute", "match": "3000/minute", "reviews": "600/minute",
+DEFAULT_RATE_LIMITS = {"load": "6000/minute", "match": "6000/minute", "reviews": "600/minute",
                        "job_submit": "120/minute"}
 
 
