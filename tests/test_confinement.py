@@ -451,3 +451,12 @@ def test_named_file_may_lead_anywhere(tmp_path: Path, outside: Path) -> None:
     other = link(tmp_path / "ds" / "other.txt", write(outside / "other.txt", f"{SECRET}\n"))
     with pytest.raises(PathError, match="outside ds/"):
         files.read_text(other)
+
+
+def test_a_path_that_cannot_be_resolved_is_named_relative_to_the_root(tmp_path: Path) -> None:
+    """The error text is made only on failure (ConfinedFiles.resolve), and still names the path
+    as the root sees it, never where the server keeps its data."""
+    files = ConfinedFiles(tmp_path)
+    with pytest.raises(PathError, match=r"'sub/a\\x00b': cannot resolve \(ValueError\)") as caught:
+        files.resolve(tmp_path / "sub" / "a\x00b")
+    assert str(tmp_path) not in caught.value.message

@@ -178,6 +178,18 @@ def blocked(client: TestClient, user: str | None = None) -> httpx.Response:
     return client.post("/api/jobs", json={"kind": "steps", "params": {"n": 2, "block": True}}, headers=headers)
 
 
+def blocked_running(client: TestClient, user: str | None = None) -> httpx.Response:
+    """:func:`blocked`, returned once that job runs: it no longer counts as queued, so the
+    submissions after it meet the queue cap in a known order (CI once saw the worker take the first
+    job only after the second had been refused, and then accept the third)."""
+    answer = blocked(client, user)
+    deadline = time.monotonic() + 60
+    while client.get(f"/api/jobs/{answer.json()['id']}").json()["status"] == "queued":
+        assert time.monotonic() < deadline, "the first job never started"
+        time.sleep(0.02)
+    return answer
+
+
 def test_queued_jobs_are_capped_per_user(root: Path, tmp_path: Path) -> None:
     client = make_client(root, tmp_path, max_queued_jobs=2, job_workers=1)
 
@@ -187,7 +199,8 @@ def test_queued_jobs_are_capped_per_user(root: Path, tmp_path: Path) -> None:
 
     client.app.dependency_overrides[deps.current_user] = user_of  # type: ignore[attr-defined]
     with client:
-        answers = [blocked(client, "ada") for _ in range(4)]  # one runs, two queue, the fourth is refused
+        # One runs, two queue, the fourth is refused.
+        answers = [blocked_running(client, "ada")] + [blocked(client, "ada") for _ in range(3)]
         refused = answers[-1]
         body = assert_error(refused, 429, "QueueFullError")
         assert body["setting"] == "max_queued_jobs" and body["limit"] == 2 and "'ada'" in body["message"]
@@ -201,7 +214,7 @@ def test_queued_jobs_are_capped_per_user(root: Path, tmp_path: Path) -> None:
 def test_without_accounts_everyone_shares_one_queue(root: Path, tmp_path: Path) -> None:
     client = make_client(root, tmp_path, max_queued_jobs=1, job_workers=1)
     with client:
-        answers = [blocked(client) for _ in range(3)]
+        answers = [blocked_running(client)] + [blocked(client) for _ in range(2)]
         assert answers[0].status_code == 202
         assert_error(answers[-1], 429, "QueueFullError")
         for record in client.get("/api/jobs").json():

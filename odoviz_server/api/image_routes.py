@@ -4,6 +4,7 @@ placeholder where the file is missing."""
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from pathlib import PurePosixPath
 from typing import Annotated
 
@@ -60,7 +61,7 @@ async def pose_image_jpeg(
         ref = pose_image_ref(loaded, index, camera, settings.data_root)
         key = None if ref.path is None else ImageCache.key(ref.path, ref.bayer, max_size)
         if key is not None and (data := cache.get(key)) is not None:
-            return _encoded(data, key, request)
+            return _encoded(key, request, lambda: data)
 
     def answer() -> Response:
         ref = pose_image_ref(store.get(traj_id), index, camera, settings.data_root)
@@ -84,23 +85,18 @@ def _jpeg(ref: PoseImageRef, max_size: int | None, request: Request, cache: Imag
     if ref.path is None:
         raise NotFoundError(ref.name)
     key = ImageCache.key(ref.path, ref.bayer, max_size)
-    if request.headers.get("if-none-match") == _etag(key):  # the client has it: no decoding
-        return _encoded(b"", key, request)
     max_pixels = request.app.state.settings.max_image_pixels  # checked on the header, before decoding
-    return _encoded(pose_jpeg(ref, max_size, cache, max_pixels, key), key, request)
+    return _encoded(key, request, lambda: pose_jpeg(ref, max_size, cache, max_pixels, key))
 
 
-def _etag(key: tuple[object, ...] | None) -> str:
-    return '"' + hashlib.sha256(repr(key).encode()).hexdigest()[:20] + '"'
-
-
-def _encoded(data: bytes, key: tuple[object, ...] | None, request: Request) -> Response:
-    """The JPEG ``data`` of cache key ``key`` with its ETag; 304 when the client has that one."""
-    etag = _etag(key)
+def _encoded(key: tuple[object, ...] | None, request: Request, data: Callable[[], bytes]) -> Response:
+    """The JPEG ``data()`` of cache key ``key`` with its ETag; 304, without calling ``data``
+    (no decoding), when the client has that one."""
+    etag = '"' + hashlib.sha256(repr(key).encode()).hexdigest()[:20] + '"'
     headers = {"ETag": etag, "Cache-Control": "no-cache"}
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers=headers)
-    return Response(data, media_type="image/jpeg", headers=headers)
+    return Response(data(), media_type="image/jpeg", headers=headers)
 
 
 def raw_bayer_pattern(registry: Registry, relative: str) -> str | None:
