@@ -37,7 +37,7 @@ from locust import FastHttpUser, constant, task
 from locust.env import Environment
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_websockets import add_users, start_server, stop_server  # noqa: E402
+from bench_websockets import add_users, auth_wanted, start_server, stop_server  # noqa: E402
 from timing import machine  # noqa: E402
 
 from odoviz_server.api.auth_routes import SESSION_COOKIE  # noqa: E402
@@ -146,12 +146,7 @@ def main() -> None:
                         help="default: on when the accounts code (odoviz_server.auth) is installed")
     parser.add_argument("--demo", type=Path, default=None, help="an existing demo data root (else generated)")
     opts = parser.parse_args()
-    try:
-        import odoviz_server.auth  # noqa: F401
-        has_auth = True
-    except ImportError:
-        has_auth = False
-    auth = (opts.auth or ("on" if has_auth else "off")) == "on"
+    auth = auth_wanted(opts.auth)
     print(f"machine: {machine()}")
     with tempfile.TemporaryDirectory() as tmp:
         demo = opts.demo

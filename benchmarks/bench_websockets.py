@@ -76,6 +76,17 @@ def stop_server(proc: subprocess.Popen[bytes]) -> None:
         proc.wait(10)
 
 
+def auth_wanted(choice: str | None) -> bool:
+    """``--auth on/off``, or on by default where the accounts code (odoviz_server.auth) is installed."""
+    if choice is not None:
+        return choice == "on"
+    try:
+        import odoviz_server.auth  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def add_users(state: Path, count: int) -> list[str]:
     """Accounts ``user0`` .. ``user{count-1}`` in ``state``'s user store, each with one login session
     made there (as a login earlier in the day would have); returns the sessions' cookie values.
@@ -152,12 +163,7 @@ def main() -> None:
     parser.add_argument("--auth", choices=("on", "off"), default=None)
     parser.add_argument("--demo", type=Path, default=None)
     opts = parser.parse_args()
-    try:
-        import odoviz_server.auth  # noqa: F401
-        has_auth = True
-    except ImportError:
-        has_auth = False
-    auth = (opts.auth or ("on" if has_auth else "off")) == "on"
+    auth = auth_wanted(opts.auth)
     print(f"machine: {machine()}")
     print(f"{opts.sockets} concurrent viewer websockets, auth {'on' if auth else 'off'}, {opts.runs} runs")
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,5 +1,7 @@
 """A real uvicorn server in a child process, for tests that need a real HTTP connection (keep-alive
-after errors) or the server's own memory (a huge request body must not grow its RSS).
+after errors) or the server's own memory (a huge request body must not grow its RSS); and
+:func:`served_in_thread`, an app under a real uvicorn in this process (real websocket handshakes,
+with the app's state at hand).
 
 ``python tests/live_server.py CONFIG_JSON`` serves ``create_app(Settings(**config["settings"]))`` on
 ``127.0.0.1:config["port"]``; with ``config["boom"]`` it adds ``GET /test/boom``, which raises a bug
@@ -14,6 +16,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -22,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import uvicorn
 
 
 @dataclass(frozen=True)
@@ -44,6 +48,25 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+@contextmanager
+def served_in_thread(app: Any, **config: Any) -> Iterator[int]:
+    """Serve ``app`` on a free loopback port under uvicorn in a daemon thread (``config``: more
+    ``uvicorn.Config`` options); yield the port once it listens; then stop the server and the app's
+    viewer."""
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", **config))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    while not server.started:
+        time.sleep(0.02)
+    try:
+        yield port
+    finally:
+        server.should_exit = True
+        thread.join(10)
+        app.state.viewer.stop()
 
 
 @contextmanager

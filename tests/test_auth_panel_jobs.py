@@ -5,18 +5,15 @@ jobs (403 on the API, Forbidden in their own tab), with no change in any panel."
 from __future__ import annotations
 
 import asyncio
-import socket
-import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import httpx
 import pytest
-import uvicorn
 import viser
 import websockets
+from live_server import served_in_thread
 from test_auth_api import make_users
 from test_jobs_runner import StepsKind
 from test_viewer_proxy import hello, read_until, wait_sessions
@@ -51,20 +48,8 @@ def served(tmp_path: Path) -> Iterator[tuple[Any, str, dict[str, str]]]:
     registry = build_registry(use_entry_points=False)
     registry.job_kinds["steps"] = StepsKind
     app = create_app(Settings(data_root=root, state_dir=state, auth="password"), registry)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    while not server.started:
-        time.sleep(0.02)
-    try:
+    with served_in_thread(app) as port:
         yield app, f"127.0.0.1:{port}", creds
-    finally:
-        server.should_exit = True
-        thread.join(10)
-        app.state.viewer.stop()
 
 
 def wait_final(runner: JobRunner, job_id: str) -> str:

@@ -5,17 +5,14 @@ the machine reaches the 3D scene around the proxy."""
 from __future__ import annotations
 
 import asyncio
-import socket
-import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-import uvicorn
 import viser
 import websockets
+from live_server import served_in_thread
 from test_auth_api import BOB, make_users, password_app
 from test_viewer_proxy import hello, read_until
 
@@ -41,20 +38,8 @@ def served(demo: Path, tmp_path: Path) -> Iterator[tuple[Any, str, str]]:
     sid = store.create_session(BOB[0])
     store.close()
     app = password_app(demo, state)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    while not server.started:
-        time.sleep(0.02)
-    try:
+    with served_in_thread(app) as port:
         yield app, f"127.0.0.1:{port}", sid
-    finally:
-        server.should_exit = True
-        thread.join(10)
-        app.state.viewer.stop()
 
 
 def test_the_viewer_websocket_is_refused_without_a_session(served: tuple[Any, str, str]) -> None:

@@ -5,17 +5,15 @@ from __future__ import annotations
 
 import asyncio
 import socket
-import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-import uvicorn
 import viser
 import websockets
 from fastapi.testclient import TestClient
+from live_server import served_in_thread
 from pydantic import ValidationError
 from starlette.testclient import WebSocketDenialResponse
 
@@ -181,20 +179,8 @@ def test_a_cross_site_viewer_websocket_is_refused_before_viser_starts(root, tmp_
 def served(root: Path, tmp_path: Path) -> Iterator[tuple[Any, int]]:
     """(app, port) under a real uvicorn: its websocket denial is a real HTTP answer to the handshake."""
     app = create_app(Settings(data_root=root, state_dir=tmp_path / "state", tile_url=None))
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    while not server.started:
-        time.sleep(0.02)
-    try:
+    with served_in_thread(app) as port:
         yield app, port
-    finally:
-        server.should_exit = True
-        thread.join(10)
-        app.state.viewer.stop()
 
 
 def test_real_websockets_same_origin_connects_cross_site_gets_403(served):

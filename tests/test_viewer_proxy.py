@@ -4,8 +4,6 @@ shutdown; sessions per websocket client. Raw `websockets` clients stand in for b
 from __future__ import annotations
 
 import asyncio
-import socket
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,11 +12,11 @@ from typing import Any
 import httpx
 import msgspec
 import pytest
-import uvicorn
 import viser
 import websockets
 import zstandard
 from fastapi.testclient import TestClient
+from live_server import served_in_thread
 
 from odoviz_server.app import create_app
 from odoviz_server.demo import generate
@@ -41,21 +39,8 @@ def make_app(demo: Path, tmp_path: Path) -> Any:
 def served(demo: Path, tmp_path: Path) -> Iterator[tuple[Any, str]]:
     """(app, "127.0.0.1:<port>") of the app under a real uvicorn in a thread."""
     app = make_app(demo, tmp_path)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
-                                           ws_max_size=64 * 2**20))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    while not server.started:
-        time.sleep(0.02)
-    try:
+    with served_in_thread(app, ws_max_size=64 * 2**20) as port:
         yield app, f"127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(10)
-        app.state.viewer.stop()
 
 
 def decoded(frame: bytes) -> bytes:

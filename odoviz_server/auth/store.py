@@ -24,6 +24,7 @@ from typing import Any
 from odoviz_server.auth.errors import LoginFailed
 from odoviz_server.auth.passwords import hash_password, needs_rehash, verify_password
 from odoviz_server.errors import ConfError, NotFoundError
+from odoviz_server.io.sqlite_db import connect, create_schema, immediate, schema_version
 
 SCHEMA_VERSION = 1
 ROLES = ("user", "admin")
@@ -87,25 +88,16 @@ class UserStore:
         with contextlib.suppress(OSError):  # e.g. a file another account owns: leave its mode
             self.path.chmod(0o600)
         with self._lock:
-            version = int(db.execute("PRAGMA user_version").fetchone()[0])
-            if version > SCHEMA_VERSION:
-                raise ConfError(f"{self.path.name}: users database schema {version} is newer than this "
-                                f"server's ({SCHEMA_VERSION}); upgrade odoviz-server")
-            if version == 0:
-                db.execute("BEGIN IMMEDIATE")
-                if int(db.execute("PRAGMA user_version").fetchone()[0]) == 0:  # another process won
-                    for statement in filter(str.strip, _SCHEMA.split(";")):
-                        db.execute(statement)
-                    db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
-                db.execute("COMMIT")
+            if schema_version(db, self.path, "users database", SCHEMA_VERSION) == 0:
+                with immediate(db):
+                    if schema_version(db, self.path, "users database", SCHEMA_VERSION) == 0:  # no other process won
+                        create_schema(db, _SCHEMA, SCHEMA_VERSION)
 
     def _conn(self) -> sqlite3.Connection:
         """The connection, opened again after :meth:`close` (an app may be started and stopped
         several times, e.g. by test clients; its shutdown closes the store)."""
         if self._db is None:
-            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=10.0)
-            self._db.row_factory = sqlite3.Row
-            self._conn().execute("PRAGMA journal_mode=WAL")
+            self._db = connect(self.path)
         return self._db
 
     def close(self) -> None:

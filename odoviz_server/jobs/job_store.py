@@ -22,6 +22,7 @@ from typing import Any
 import orjson
 
 from odoviz_server.errors import ConfError, NotFoundError, OdovizError
+from odoviz_server.io.sqlite_db import connect, create_schema, immediate, schema_version
 
 SCHEMA_VERSION = 2  # 2: jobs.submitted_by (the account that submitted it; docs/auth.md)
 STATUSES = ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")
@@ -108,37 +109,25 @@ class JobStore:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
         # autocommit (isolation_level=None): every statement is its own transaction unless BEGIN'd.
-        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=10.0)
-        self._db.row_factory = sqlite3.Row
-        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db = connect(self.path)
         self._db.execute("PRAGMA synchronous=NORMAL")
         self._migrate()
 
     def _migrate(self) -> None:
-        with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                version = int(self._db.execute("PRAGMA user_version").fetchone()[0])
-                if version > SCHEMA_VERSION:
-                    raise ConfError(f"{self.path.name}: jobs database schema {version} is newer than this "
-                                    f"server's ({SCHEMA_VERSION}); upgrade odoviz-server")
-                if version == 0:
-                    for statement in filter(str.strip, _SCHEMA.split(";")):
-                        self._db.execute(statement)
-                    self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
-                elif version == 1:  # a database from before accounts: its jobs have no submitter
-                    self._db.execute("ALTER TABLE jobs ADD COLUMN submitted_by TEXT")
-                    self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
-                # Where a job ran (docs/cluster.md): added when missing rather than by a schema version,
-                # so an older server still opens the file (it never reads these columns).
-                have = {row[1] for row in self._db.execute("PRAGMA table_info(jobs)")}
-                for column in ("executor", "node"):
-                    if column not in have:
-                        self._db.execute(f"ALTER TABLE jobs ADD COLUMN {column} TEXT")
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
+        db = self._db
+        with self._lock, immediate(db):
+            version = schema_version(db, self.path, "jobs database", SCHEMA_VERSION)
+            if version == 0:
+                create_schema(db, _SCHEMA, SCHEMA_VERSION)
+            elif version == 1:  # a database from before accounts: its jobs have no submitter
+                db.execute("ALTER TABLE jobs ADD COLUMN submitted_by TEXT")
+                db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+            # Where a job ran (docs/cluster.md): added when missing rather than by a schema version,
+            # so an older server still opens the file (it never reads these columns).
+            have = {row[1] for row in db.execute("PRAGMA table_info(jobs)")}
+            for column in ("executor", "node"):
+                if column not in have:
+                    db.execute(f"ALTER TABLE jobs ADD COLUMN {column} TEXT")
 
     def close(self) -> None:
         with self._lock:

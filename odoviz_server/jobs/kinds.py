@@ -238,6 +238,13 @@ class InputSpec:
                 "type": self.type}
 
 
+def numbered_file_inputs(name: str, first: str, more: str, count: int) -> tuple[InputSpec, ...]:
+    """File inputs for a kind that takes 1 to ``count`` of the same thing: ``name`` (required,
+    described by ``first``), then the optional ``name_2`` .. ``name_<count>`` (described by ``more``)."""
+    extra = tuple(InputSpec(f"{name}_{k}", more, required=False, type="file") for k in range(2, count + 1))
+    return (InputSpec(name, first, type="file"), *extra)
+
+
 class JobKind:
     """Base of every job kind. Subclasses set the class attributes and implement :meth:`run`.
 

@@ -6,20 +6,13 @@ from pathlib import Path
 from typing import Any
 
 from odoviz_server.jobs.job_refs import JobRef, first_result_file
-from odoviz_server.jobs.kinds import InputSpec, JobCancelled, JobKind, Reporter
+from odoviz_server.jobs.kinds import InputSpec, JobCancelled, JobKind, Reporter, numbered_file_inputs
 from odoviz_server.training import TRAIN_EXTRA
 from odoviz_server.training.embedders import MODEL_FILES
 from odoviz_server.training.params import EmbedParams, TrainDescriptorParams
 
 #: Most traversals besides the reference a train_descriptor job takes (inputs other, other_2, ...).
 MAX_OTHERS = 5
-
-
-def _other_inputs() -> tuple[InputSpec, ...]:
-    first = InputSpec("other", "another traversal of the same route (trajectory file)", type="file")
-    more = tuple(InputSpec(f"other_{k}", "one more traversal (trajectory file)", required=False, type="file")
-                 for k in range(2, MAX_OTHERS + 1))
-    return (first, *more)
 
 
 class TrainDescriptorKind(JobKind):
@@ -32,7 +25,8 @@ class TrainDescriptorKind(JobKind):
     requires_extra = TRAIN_EXTRA
     inputs = (
         InputSpec("reference", "the reference traversal (trajectory file)", type="file"),
-        *_other_inputs(),
+        *numbered_file_inputs("other", "another traversal of the same route (trajectory file)",
+                              "one more traversal (trajectory file)", MAX_OTHERS),
         InputSpec("weights", "backbone weights (.pt/.pth state dict) to start from", required=False, type="file"),
     )
 

@@ -6,19 +6,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from odoviz_server.jobs.kinds import InputSpec, JobCancelled, JobKind, Reporter
+from odoviz_server.jobs.kinds import InputSpec, JobCancelled, JobKind, Reporter, numbered_file_inputs
 from odoviz_server.training import TRAIN_EXTRA
 from odoviz_server.training.scene_params import TrainSceneClassifierParams, TrainVAEParams
 
 #: Most traversals a train_vae job takes (inputs trajectory, trajectory_2, ...).
 MAX_TRAVERSALS = 6
-
-
-def _trajectory_inputs() -> tuple[InputSpec, ...]:
-    first = InputSpec("trajectory", "a traversal whose images to train on (trajectory file)", type="file")
-    more = tuple(InputSpec(f"trajectory_{k}", "one more traversal (trajectory file)", required=False, type="file")
-                 for k in range(2, MAX_TRAVERSALS + 1))
-    return (first, *more)
 
 
 class TrainVAEKind(JobKind):
@@ -29,7 +22,8 @@ class TrainVAEKind(JobKind):
                    "traversals' images; writes vae.pt, curve.json and reconstruction PNGs")
     params_model = TrainVAEParams
     requires_extra = TRAIN_EXTRA
-    inputs = _trajectory_inputs()
+    inputs = numbered_file_inputs("trajectory", "a traversal whose images to train on (trajectory file)",
+                                  "one more traversal (trajectory file)", MAX_TRAVERSALS)
 
     def run(self, params: TrainVAEParams, inputs: dict[str, Path], workdir: Path,
             reporter: Reporter) -> dict[str, Any]:
