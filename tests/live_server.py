@@ -103,8 +103,6 @@ def live_server(settings: dict[str, Any], *, boom: bool = False, timeout_s: floa
 
 
 def _serve(config: dict[str, Any]) -> None:
-    import uvicorn
-
     from odoviz_server.app import create_app
     from odoviz_server.registry import build_registry
     from odoviz_server.settings import Settings
