@@ -23,13 +23,16 @@ from odoviz_server.api import (
     plugin_routes,
     trajectory_routes,
 )
+from odoviz_server.api.answers import ANSWERS_MAX_BYTES
 from odoviz_server.api.auth_routes import install_auth
 from odoviz_server.api.error_responses import install_error_handlers
 from odoviz_server.api.limits import install_limits
 from odoviz_server.api.security import install_host_origin_checks, install_rate_limits
 from odoviz_server.errors import NotFoundError
 from odoviz_server.jobs import JobRunner
+from odoviz_server.model.bytes_lru import BytesLRU
 from odoviz_server.model.memo import Memo
+from odoviz_server.model.pose_images import ImageCache
 from odoviz_server.model.trajectory_store import TrajectoryStore
 from odoviz_server.registry import Registry, build_registry
 from odoviz_server.settings import Settings
@@ -57,6 +60,8 @@ def create_app(settings: Settings, registry: Registry | None = None) -> FastAPI:
     app.state.registry = registry
     app.state.store = TrajectoryStore.from_settings(registry, settings)
     app.state.memo = Memo()
+    app.state.answers = BytesLRU(ANSWERS_MAX_BYTES)  # encoded JSON answers (api/answers.py)
+    app.state.image_cache = ImageCache()  # encoded JPEGs (api/image_routes.py)
     #: Called at shutdown, last added first (with a lifespan, Starlette runs no "shutdown" handlers).
     app.state.on_shutdown = []
     # Started on startup (or lazily on first use), stopped on shutdown: see _lifespan.

@@ -24,12 +24,9 @@ JSON_MEDIA_TYPE = "application/json"
 
 
 async def get_answers(request: Request) -> BytesLRU:
-    """The app's answer cache, created on first use (kept on ``app.state``, never a module global)."""
-    state = request.app.state
-    cache: BytesLRU | None = getattr(state, "answers", None)
-    if cache is None:
-        cache = state.answers = BytesLRU(ANSWERS_MAX_BYTES)
-    return cache
+    """The app's answer cache (``app.state.answers``, made by ``create_app``)."""
+    answers: BytesLRU = request.app.state.answers
+    return answers
 
 
 AnswersDep = Annotated[BytesLRU, Depends(get_answers)]

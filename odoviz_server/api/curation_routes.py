@@ -16,7 +16,7 @@ from fastapi import APIRouter, Query, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
 
-from odoviz_server.api.answers import AnswersDep, cached_json
+from odoviz_server.api.answers import JSON_MEDIA_TYPE, AnswersDep, cached_json
 from odoviz_server.api.deps import MemoDep, SettingsDep, StoreDep
 from odoviz_server.curation import pipelines as curation
 from odoviz_server.curation.exports import Traversal, sampled_poses_record
@@ -96,7 +96,7 @@ async def match(body: CurationRequest, store: StoreDep, memo: MemoDep, answers: 
     for traj_id in (body.reference, *body.targets):
         store.check_known(traj_id)
     if not isinstance(body.queries, str):  # explicit positions: too many keys to be worth keeping
-        return Response(await run_in_threadpool(encode), media_type="application/json")
+        return Response(await run_in_threadpool(encode), media_type=JSON_MEDIA_TYPE)
     key = ("match", body.reference, tuple(body.targets), body.queries, body.sampling.every_m,
            body.sampling.every_deg, tuple(sorted((body.params or {}).items())))
     return await cached_json(answers, key, encode)

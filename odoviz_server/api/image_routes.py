@@ -30,11 +30,8 @@ PLACEHOLDER_HEADER = "X-Odoviz-Placeholder"
 
 
 async def get_image_cache(request: Request) -> ImageCache:
-    """The app's JPEG cache, created on first use (kept on ``app.state``, never a module global)."""
-    state = request.app.state
-    cache: ImageCache | None = getattr(state, "image_cache", None)
-    if cache is None:
-        cache = state.image_cache = ImageCache()
+    """The app's JPEG cache (``app.state.image_cache``, made by ``create_app``)."""
+    cache: ImageCache = request.app.state.image_cache
     return cache
 
 
